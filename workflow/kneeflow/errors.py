@@ -1,0 +1,20 @@
+"""Error types shared by every stage.
+
+An :class:`InputError` is raised for bad user input. Its message names the file,
+the field and what was expected, and the CLI prints it as one line (no traceback).
+"""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad user input: one clear message naming the file, the field and what was expected."""
+
+    def __init__(self, path, field: str, expected: str, found: str | None = None):
+        self.path = str(path) if path is not None else None
+        self.field = field
+        self.expected = expected
+        self.found = found
+        where = f"{self.path}: " if self.path else ""
+        got = f" (found {found})" if found is not None else ""
+        super().__init__(f"{where}{field}: expected {expected}{got}")

@@ -1,0 +1,108 @@
+"""Provenance and safe output writing shared by every stage.
+
+Every JSON/YAML output carries the package version, the config values the stage
+used and the SHA-256 of its input files (DESIGN.md, Conventions). Outputs are
+written to a temporary sibling and renamed into place, so a failed run never
+leaves a partial file that looks complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import platform
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from . import __version__
+
+
+def sha256_file(path: str | os.PathLike, chunk_bytes: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(chunk_bytes), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def provenance(config: Mapping[str, Any] | None = None,
+               inputs: Mapping[str, str | os.PathLike | None] | None = None) -> dict:
+    """The provenance block: package version, config used, input checksums."""
+    files = {}
+    for name, path in (inputs or {}).items():
+        if path is None:
+            continue
+        files[name] = {"path": str(path), "sha256": sha256_file(path)}
+    return {
+        "kneeflow_version": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "config": to_jsonable(dict(config or {})),
+        "inputs": files,
+    }
+
+
+def to_jsonable(value: Any) -> Any:
+    """Convert numpy scalars/arrays and paths (recursively) into JSON types."""
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, os.PathLike):
+        return str(value)
+    return value
+
+
+def write_json(path: str | os.PathLike, payload: Mapping[str, Any]) -> Path:
+    """Write JSON atomically (temporary name, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as handle:
+        json.dump(to_jsonable(payload), handle, indent=2, sort_keys=False)
+        handle.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+@contextlib.contextmanager
+def staged_directory(final_dir: str | os.PathLike, subdirs: tuple[str, ...] = ()) -> Iterator[Path]:
+    """Yield a temporary directory whose contents are moved into ``final_dir`` on success.
+
+    Only the named ``subdirs`` (or, if empty, every top-level entry written) are
+    moved; each replaces its previous version whole. On any exception the
+    temporary directory is removed and ``final_dir`` is left as it was, so no
+    partial output ever looks complete and nothing the user had is touched.
+    """
+    final_dir = Path(final_dir)
+    final_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".staging-", dir=final_dir))
+    try:
+        for sub in subdirs:
+            (tmp / sub).mkdir(parents=True, exist_ok=True)
+        yield tmp
+        for entry in sorted(tmp.iterdir()):
+            target = final_dir / entry.name
+            if entry.is_dir():
+                for item in sorted(entry.rglob("*")):
+                    if item.is_file():
+                        dest = target / item.relative_to(entry)
+                        dest.parent.mkdir(parents=True, exist_ok=True)
+                        os.replace(item, dest)
+            else:
+                os.replace(entry, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
