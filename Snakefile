@@ -1,0 +1,19 @@
+# kneeflow: subject-specific knee mechanics, images to prediction.
+# Run: `make run` (or `snakemake --cores 2`). Config: config/config.yaml, config/subjects.tsv.
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+include: "rules/common.smk"
+include: "rules/demo.smk"
+include: "rules/segment.smk"
+
+
+rule all:
+    input:
+        all_targets(),
+    default_target: True

@@ -1,0 +1,45 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: kneeflow workflow configuration
+type: object
+additionalProperties: false
+required: [subjects, segment]
+properties:
+  subjects:
+    type: string
+    description: path of the subject table (TSV)
+  run_subjects:
+    type: array
+    items: {type: string}
+    description: subject ids to run (default every row of the table)
+  demo:
+    type: object
+    additionalProperties: false
+    properties:
+      seed: {type: integer, minimum: 0, default: 0}
+      spacing_mm: {type: number, exclusiveMinimum: 0.05, maximum: 3.0, default: 0.5}
+      noise_hu: {type: number, minimum: 0, maximum: 500, default: 20.0}
+      psf_sigma_mm: {type: number, minimum: 0, maximum: 5, default: 0.4}
+  segment:
+    type: object
+    additionalProperties: false
+    properties:
+      image_units: {enum: [mm, m], default: mm}
+      cad_units: {enum: [mm, m], default: m}
+      bone_threshold_hu: {type: number, minimum: -200, maximum: 1500, default: 200.0}
+      metal_threshold_hu: {type: number, minimum: 1000, maximum: 10000, default: 2000.0}
+      metal_exclusion_mm: {type: number, minimum: 0, maximum: 5, default: 1.0}
+      separation_depth_mm: {type: number, exclusiveMinimum: 0, maximum: 10, default: 2.5}
+      taubin_iterations: {type: integer, minimum: 0, maximum: 200, default: 10}
+      face_count:
+        type: object
+        additionalProperties: {type: integer, minimum: 500, maximum: 2000000}
+      icp:
+        type: object
+        additionalProperties: false
+        properties:
+          max_iterations: {type: integer, minimum: 1, maximum: 1000, default: 100}
+          trim_fraction: {type: number, exclusiveMinimum: 0.3, maximum: 1.0, default: 0.9}
+          samples: {type: integer, minimum: 100, maximum: 200000, default: 5000}
+      qc_samples: {type: integer, minimum: 100, maximum: 1000000, default: 20000}
+      qc_metal_exclusion_mm: {type: number, minimum: 0, maximum: 20, default: 3.0}
+      seed: {type: integer, minimum: 0, default: 0}

@@ -1,0 +1,55 @@
+# Helpers shared by every rule file: config validation, subject table, input functions.
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(workflow.basedir) / "workflow"))  # kneeflow importable without install
+
+from kneeflow.config import load_subjects, select_subjects, validate_config
+from kneeflow.errors import InputError
+
+try:
+    validate_config(config, Path(workflow.basedir) / "config/schemas/config.schema.yaml",
+                    source="config (config/config.yaml and --configfile)")
+    SUBJECTS = load_subjects(config["subjects"], Path(workflow.basedir) / "config/schemas/subjects.schema.yaml")
+    RUN_SUBJECTS = select_subjects(SUBJECTS, config.get("run_subjects"))
+except InputError as error:
+    raise WorkflowError(f"kneeflow: {error}") from None
+
+CAD_FIELDS = {
+    "femoral_component": "cad_femoral_component",
+    "tibial_tray": "cad_tibial_tray",
+    "tibial_insert": "cad_tibial_insert",
+    "patellar_component": "cad_patellar_component",
+}
+BONES = ["femur", "tibia", "patella", "fibula"]
+
+
+wildcard_constraints:
+    subject="|".join(SUBJECTS) if SUBJECTS else "[^/]+",
+
+
+def subject(wildcards):
+    return SUBJECTS[wildcards.subject]
+
+
+def segment_inputs(wildcards):
+    """Files the segmentation of one subject reads (optional ones only when given)."""
+    row = subject(wildcards)
+    files = {"image": row["image"]}
+    for key in ("labels", "label_table"):
+        if key in row:
+            files[key] = row[key]
+    for name, column in CAD_FIELDS.items():
+        if column in row:
+            files[f"cad_{name}"] = row[column]
+    return files
+
+
+def all_targets():
+    targets = []
+    for sid in RUN_SUBJECTS:
+        targets += expand("results/{subject}/meshes/{bone}.stl", subject=sid, bone=BONES)
+        targets += expand("results/{subject}/segmentation/{name}",
+                          subject=sid, name=["labels.nii.gz", "landmarks.json", "qc.json"])
+    return targets

@@ -1,0 +1,22 @@
+# The generated demo subject: a synthetic right TKR knee (CT, implant CAD, ground truth).
+
+
+rule demo_subject:
+    output:
+        ct="resources/demo/ct.nii.gz",
+        cad=expand("resources/demo/cad/{part}.stl",
+                   part=["femoral_component", "tibial_tray", "tibial_insert", "patellar_button"]),
+        truth=expand("resources/demo/truth/{part}.stl", part=BONES),
+        poses="resources/demo/truth/poses.json",
+        subject="resources/demo/subject.json",
+    params:
+        demo=config.get("demo", {}),
+    log:
+        "logs/demo/demo_subject.log",
+    benchmark:
+        "benchmarks/results/demo/demo_subject.tsv"
+    threads: 1
+    conda:
+        "../envs/segment.yaml"
+    script:
+        "../workflow/scripts/demo_subject.py"

@@ -1,0 +1,138 @@
+"""``kneeflow`` command line: one subcommand per stage, each a thin wrapper of a plain function.
+
+Bad input ends with one line ``kneeflow: error: <file>: <field>: expected ...`` and exit code 2;
+nothing partial is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import InputError
+
+
+def _read_config(path: str | None) -> dict:
+    if not path:
+        return {}
+    import yaml
+
+    config_path = Path(path)
+    if not config_path.is_file():
+        raise InputError(config_path, "--config", "an existing YAML config file", "no such file")
+    try:
+        loaded = yaml.safe_load(config_path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(config_path, "--config", "valid YAML", str(exc).splitlines()[0]) from None
+    if not isinstance(loaded, dict):
+        raise InputError(config_path, "--config", "a mapping at the top level", type(loaded).__name__)
+    return loaded
+
+
+def _cmd_demo(args) -> dict:
+    from .demo.generate import generate_demo_subject
+
+    section = _read_config(args.config).get("demo", {})
+    return generate_demo_subject(
+        args.out, seed=int(section.get("seed", args.seed)),
+        spacing_m=float(section.get("spacing_mm", 0.5)) * 1e-3,
+        noise_hu=float(section.get("noise_hu", 20.0)),
+        psf_sigma_m=float(section.get("psf_sigma_mm", 0.4)) * 1e-3)
+
+
+def _cmd_phantom_ct(args) -> dict:
+    from .imaging.phantom import run_phantom_ct
+
+    specs = []
+    for item in args.mesh:
+        parts = item.split(":")
+        if len(parts) not in (2, 3):
+            raise InputError(None, "--mesh", "PATH:MATERIAL or PATH:MATERIAL:POSE_JSON", item)
+        specs.append((parts[0], parts[1], parts[2] if len(parts) == 3 else ""))
+    return run_phantom_ct(specs, args.out, spacing_m=args.spacing_mm * 1e-3, margin_m=args.margin_mm * 1e-3,
+                          rotation_deg=tuple(args.rotation_deg), psf_sigma_m=args.psf_sigma_mm * 1e-3,
+                          noise_hu=args.noise_hu, seed=args.seed, units=args.units)
+
+
+def _cmd_segment(args) -> dict:
+    from .segment.stage import run_segment
+
+    config = _read_config(args.config)
+    cad = {}
+    for item in args.cad or []:
+        name, _, path = item.partition("=")
+        if not path:
+            raise InputError(None, "--cad", "NAME=PATH (e.g. femoral_component=cad/femoral.stl)", item)
+        cad[name] = path
+    qc = run_segment(args.image, args.out, labels_path=args.labels, label_table_path=args.label_table,
+                     cad_paths=cad, reference_dir=args.reference, config_section=config.get("segment", {}),
+                     side=args.side)
+    return {"structures": {k: {"faces": v["faces"], "watertight": v["watertight"]}
+                           for k, v in qc["structures"].items()},
+            "timings_s": qc["timings_s"]}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="kneeflow", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"kneeflow {__version__}")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="generate the synthetic demo subject (CT, implant CAD, truth)")
+    demo.add_argument("--out", required=True, help="output folder, e.g. resources/demo")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--config", help="YAML config; its 'demo:' section is used")
+    demo.set_defaults(func=_cmd_demo)
+
+    phantom = sub.add_parser("phantom-ct", help="CT-like volume from closed meshes with a material each")
+    phantom.add_argument("--mesh", action="append", required=True,
+                         help="PATH:MATERIAL[:POSE_JSON] (materials: bone, metal, polyethylene, soft_tissue, fat)")
+    phantom.add_argument("--out", required=True, help="output NIfTI (.nii.gz)")
+    phantom.add_argument("--spacing-mm", type=float, default=0.5)
+    phantom.add_argument("--margin-mm", type=float, default=20.0)
+    phantom.add_argument("--rotation-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                         help="voxel-grid rotation, Euler xyz (deg): an oblique scan")
+    phantom.add_argument("--psf-sigma-mm", type=float, default=0.4)
+    phantom.add_argument("--noise-hu", type=float, default=20.0)
+    phantom.add_argument("--seed", type=int, default=0)
+    phantom.add_argument("--units", choices=("m", "mm"), default="m", help="units of the mesh files")
+    phantom.set_defaults(func=_cmd_phantom_ct)
+
+    segment = sub.add_parser("segment", help="stage 1: CT -> label map, meshes, placed implants, landmarks, QC")
+    segment.add_argument("image", help="CT volume (NIfTI, HU)")
+    segment.add_argument("--out", required=True, help="output folder (gets meshes/ and segmentation/)")
+    segment.add_argument("--labels", help="optional label map (NIfTI) on the image grid, used as given")
+    segment.add_argument("--label-table", help="label names: TSV/CSV value,name, ITK-SNAP or Slicer table")
+    segment.add_argument("--cad", action="append",
+                         help="implant CAD mesh NAME=PATH; names: femoral_component, tibial_tray, "
+                              "tibial_insert (in the tray's CAD frame), patellar_component")
+    segment.add_argument("--side", choices=("right", "left"), default="right")
+    segment.add_argument("--reference", help="folder of reference meshes <structure>.stl (+ poses.json) for QC")
+    segment.add_argument("--config", help="YAML config; its 'segment:' section is used")
+    segment.set_defaults(func=_cmd_segment)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    try:
+        summary = args.func(args)
+    except InputError as exc:
+        print(f"kneeflow: error: {exc}", file=sys.stderr)
+        return 2
+    if summary is not None and not args.quiet:
+        from .provenance import to_jsonable
+
+        print(json.dumps(to_jsonable(summary), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Workflow configuration: schema validation of ``config.yaml`` and ``subjects.tsv``.
+
+Used by the Snakefile (with ``snakemake.utils.validate``, which also fills schema
+defaults) and by the tests. Each failure is one message naming the file, the
+field and what was expected.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import yaml
+
+from .errors import InputError
+
+NUMERIC_SUBJECT_FIELDS = ("mass_kg", "height_m")
+
+
+def _load_schema(schema_path) -> dict:
+    return yaml.safe_load(Path(schema_path).read_text())
+
+
+def _describe(error) -> tuple[str, str, str]:
+    """Field path, expectation and found value of a jsonschema error, in words."""
+    field = ".".join(str(p) for p in error.absolute_path) or "(top level)"
+    validator = error.validator
+    value = error.validator_value
+    if validator == "required":
+        missing = error.message.split("'")[1] if "'" in error.message else error.message
+        field = f"{field}.{missing}" if field != "(top level)" else missing
+        return field, "a value (required field)", "missing"
+    if validator == "additionalProperties":
+        return field, "only known fields (see the schema)", error.message
+    expected = {
+        "type": f"type {value}", "enum": f"one of {value}", "minimum": f">= {value}",
+        "maximum": f"<= {value}", "exclusiveMinimum": f"> {value}", "exclusiveMaximum": f"< {value}",
+        "pattern": f"text matching {value}", "minLength": f"at least {value} character(s)",
+    }.get(validator, f"{validator} {value}")
+    description = error.schema.get("description") if isinstance(error.schema, dict) else None
+    if description:
+        expected += f" ({description})"
+    return field, expected, repr(error.instance)
+
+
+def check_against_schema(instance: dict, schema_path, source, prefix: str = "") -> None:
+    """Raise :class:`InputError` for the first (best) schema violation of ``instance``."""
+    import jsonschema
+
+    schema = _load_schema(schema_path)
+    validator = jsonschema.Draft202012Validator(schema)
+    error = jsonschema.exceptions.best_match(validator.iter_errors(instance))
+    if error is not None:
+        field, expected, found = _describe(error)
+        raise InputError(source, prefix + field, expected, found)
+
+
+def validate_config(config: dict, schema_path, source="config") -> dict:
+    """Validate the workflow config (clear message), then fill schema defaults via snakemake."""
+    check_against_schema(config, schema_path, source)
+    try:
+        from snakemake.utils import validate
+    except ImportError:  # used outside Snakemake
+        return config
+    validate(config, str(schema_path), set_default=True)
+    return config
+
+
+def load_subjects(table_path, schema_path, base_dir=None) -> dict[str, dict]:
+    """Read ``subjects.tsv`` into {subject_id: row}; empty cells are absent fields."""
+    import pandas as pd
+
+    table_path = Path(table_path)
+    if not table_path.is_file():
+        raise InputError(table_path, "subjects", "an existing subject table (TSV)", "no such file")
+    frame = pd.read_csv(table_path, sep="\t", dtype=str, keep_default_na=False, comment="#")
+    if "subject_id" not in frame.columns:
+        raise InputError(table_path, "header", "a 'subject_id' column (tab-separated)",
+                         ", ".join(frame.columns))
+    subjects: dict[str, dict] = {}
+    for index, record in enumerate(frame.to_dict("records"), start=2):
+        row = {k: v.strip() for k, v in record.items() if isinstance(v, str) and v.strip()}
+        label = f"row {index} ('{row.get('subject_id', '?')}')."
+        for name in NUMERIC_SUBJECT_FIELDS:
+            if name in row:
+                try:
+                    row[name] = float(row[name])
+                except ValueError:
+                    raise InputError(table_path, label + name, "a number", repr(row[name])) from None
+        check_against_schema(row, schema_path, table_path, prefix=label)
+        if row["subject_id"] in subjects:
+            raise InputError(table_path, label + "subject_id", "unique subject ids",
+                             f"'{row['subject_id']}' twice")
+        if ("labels" in row) != ("label_table" in row):
+            raise InputError(table_path, label + "label_table",
+                             "labels and label_table given together", "only one of them")
+        subjects[row["subject_id"]] = row
+    if not subjects:
+        raise InputError(table_path, "rows", "at least one subject", "none")
+    return subjects
+
+
+def select_subjects(subjects: dict[str, dict], requested, source="config") -> list[str]:
+    """The subject ids to run; an id not in the table is an error naming it."""
+    if not requested:
+        return list(subjects)
+    unknown = [s for s in requested if s not in subjects]
+    if unknown:
+        raise InputError(source, "run_subjects", "subject ids from the subject table: " + ", ".join(subjects),
+                         ", ".join(unknown))
+    return list(requested)
+
+
+def resolve(path: str | None, base_dir) -> str | None:
+    """A subject-table path relative to the workflow directory (absolute paths kept)."""
+    if not path:
+        return None
+    return path if os.path.isabs(path) else str(Path(base_dir) / path) if base_dir else path

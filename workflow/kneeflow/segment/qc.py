@@ -1,0 +1,64 @@
+"""Quality measures of segmented surfaces: closedness, volume, surface distances."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+
+def mesh_summary(mesh: trimesh.Trimesh) -> dict:
+    """Face count, closed/manifold flags, volume (m^3) and area (m^2) of a mesh."""
+    return {
+        "faces": int(len(mesh.faces)),
+        "vertices": int(len(mesh.vertices)),
+        "watertight": bool(mesh.is_watertight),
+        "winding_consistent": bool(mesh.is_winding_consistent),
+        "volume_m3": float(mesh.volume) if mesh.is_watertight else None,
+        "area_m2": float(mesh.area),
+    }
+
+
+def _points_on(mesh: trimesh.Trimesh, n_samples: int, seed: int) -> np.ndarray:
+    points, _ = trimesh.sample.sample_surface_even(mesh, n_samples, seed=seed)
+    if len(points) < n_samples // 2:  # sample_surface_even may return fewer; top up
+        extra, _ = trimesh.sample.sample_surface(mesh, n_samples - len(points), seed=seed)
+        points = np.vstack([points, extra])
+    return points
+
+
+def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
+    """Unsigned distance (m) from each point to the nearest point of the mesh surface (exact)."""
+    _, distance, _ = trimesh.proximity.closest_point(mesh, points)
+    return np.asarray(distance)
+
+
+def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
+                               n_samples: int = 20000, seed: int = 0,
+                               exclude_near: list[trimesh.Trimesh] | None = None,
+                               exclude_radius_m: float = 0.0) -> dict:
+    """Mean and 95th-percentile symmetric surface distance (mm) between two surfaces.
+
+    Points are sampled evenly on both surfaces, each measured to the other surface
+    (exact point-to-triangle), and pooled. Points within ``exclude_radius_m`` of any
+    mesh in ``exclude_near`` (e.g. metal, which replaces bone) are left out.
+    """
+    a = _points_on(mesh_a, n_samples, seed)
+    b = _points_on(mesh_b, n_samples, seed + 1)
+    keep_a = np.ones(len(a), bool)
+    keep_b = np.ones(len(b), bool)
+    for other in exclude_near or []:
+        keep_a &= point_to_surface_distance(a, other) > exclude_radius_m
+        keep_b &= point_to_surface_distance(b, other) > exclude_radius_m
+    d_ab = point_to_surface_distance(a[keep_a], mesh_b)
+    d_ba = point_to_surface_distance(b[keep_b], mesh_a)
+    pooled = np.concatenate([d_ab, d_ba]) * 1e3
+    if pooled.size == 0:
+        return {"mean_mm": None, "p95_mm": None, "max_mm": None, "points": 0,
+                "excluded_fraction": 1.0}
+    return {
+        "mean_mm": float(pooled.mean()),
+        "p95_mm": float(np.percentile(pooled, 95)),
+        "max_mm": float(pooled.max()),
+        "points": int(pooled.size),
+        "excluded_fraction": float(1 - (keep_a.sum() + keep_b.sum()) / (len(a) + len(b))),
+    }

@@ -1,0 +1,39 @@
+"""Glue for ``workflow/scripts/*``: logging to the rule's log file, one-line errors, BLAS threads."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from typing import Callable
+
+from .errors import InputError
+
+
+def run_rule(snakemake, body: Callable[[], object]) -> None:
+    """Run ``body`` with logging into ``snakemake.log[0]`` and BLAS threads = rule threads.
+
+    An :class:`InputError` is written as one line to the log and to stderr and the job fails,
+    so Snakemake removes its outputs (nothing partial stays looking complete).
+    """
+    threads = str(getattr(snakemake, "threads", 1))
+    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[variable] = threads
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(int(threads))
+    except ImportError:
+        pass
+    log_path = snakemake.log[0] if len(snakemake.log) else None
+    handlers = [logging.StreamHandler(sys.stderr)]
+    if log_path:
+        os.makedirs(os.path.dirname(log_path) or ".", exist_ok=True)
+        handlers.append(logging.FileHandler(log_path, mode="w"))
+    logging.basicConfig(level=logging.INFO, handlers=handlers, force=True,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        body()
+    except InputError as error:
+        logging.getLogger("kneeflow").error("kneeflow: error: %s", error)
+        sys.exit(f"kneeflow: error: {error}")
