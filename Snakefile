@@ -9,6 +9,12 @@ configfile: "config/config.yaml"
 
 
 include: "rules/common.smk"
+
+
+wildcard_constraints:
+    subject="|".join(SUBJECTS),
+
+
 include: "rules/demo.smk"
 include: "rules/segment.smk"
 

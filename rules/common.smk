@@ -1,4 +1,4 @@
-# Helpers shared by every rule file: config validation, subject table, input functions.
+# Helpers shared by all rules: config validation, subject table, input functions.
 import json
 import sys
 from pathlib import Path
@@ -23,10 +23,6 @@ CAD_FIELDS = {
     "patellar_component": "cad_patellar_component",
 }
 BONES = ["femur", "tibia", "patella", "fibula"]
-
-
-wildcard_constraints:
-    subject="|".join(SUBJECTS) if SUBJECTS else "[^/]+",
 
 
 def subject(wildcards):
