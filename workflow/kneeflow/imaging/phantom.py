@@ -155,8 +155,11 @@ def _check_supersample(supersample) -> int:
 
 
 def _occupancy_block(mesh: trimesh.Trimesh, affine: np.ndarray, shape: tuple[int, int, int],
-                     S: int, path=None, field: str = "mesh"):
-    """Occupancy of the mesh's bounding sub-block: (slices, float32 block, stats) or (None, None, stats)."""
+                     S: int, path=None, field: str = "mesh", out: np.ndarray | None = None):
+    """Occupancy of the mesh's bounding sub-block: (slices, float32 block, stats) or (None, None, stats).
+
+    With ``out`` (full float32 grid of zeros) the block is written into ``out[slices]`` (a view).
+    """
     ni, nj, nk = shape
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if faces.ndim != 2 or len(faces) == 0:
@@ -278,7 +281,8 @@ def _occupancy_block(mesh: trimesh.Trimesh, affine: np.ndarray, shape: tuple[int
         f = t - m
         deps.append((m.astype(np.int64), f, sign))
     del ray, kv
-    block = np.zeros((nib, njb, nkb), dtype=np.float32)
+    slices = (slice(int(i0), int(i1)), slice(int(j0), int(j1)), slice(int(k0), int(k1)))
+    block = np.zeros((nib, njb, nkb), dtype=np.float32) if out is None else out[slices]
     rows_per_slab = max(1, _DEPOSIT_ELEMS_PER_SLAB // (njb * width))
     scale = 1.0 / S2
     for r0 in range(0, nib, rows_per_slab):
@@ -297,7 +301,6 @@ def _occupancy_block(mesh: trimesh.Trimesh, affine: np.ndarray, shape: tuple[int
         np.cumsum(diff, axis=2, out=diff)
         diff *= scale
         np.clip(diff[:, :, :nkb], 0.0, 1.0, out=block[r0:r1])
-    slices = (slice(int(i0), int(i1)), slice(int(j0), int(j1)), slice(int(k0), int(k1)))
     return slices, block, stats
 
 
@@ -319,10 +322,8 @@ def mesh_occupancy(mesh: trimesh.Trimesh, affine_m: np.ndarray, shape: tuple[int
     affine, shp = _check_grid(affine_m, shape)
     S = _check_supersample(supersample)
     out = np.zeros(shp, dtype=np.float32)
-    slices, block, stats = _occupancy_block(mesh, affine, shp, S)
+    _, _, stats = _occupancy_block(mesh, affine, shp, S, out=out)
     _warn_dropped(stats, None, "mesh")
-    if slices is not None:
-        out[slices] = block
     return out
 
 

@@ -1,0 +1,97 @@
+"""Config and subject-table validation: one clear message naming the field."""
+import shutil
+
+import pytest
+import yaml
+
+from kneeflow.config import load_subjects, select_subjects, validate_config
+from kneeflow.errors import InputError
+
+
+@pytest.fixture()
+def schemas(repo):
+    return repo / "config" / "schemas"
+
+
+def _default_config(repo):
+    return yaml.safe_load((repo / "config" / "config.yaml").read_text())
+
+
+def test_default_config_and_subjects_are_valid(repo, schemas):
+    config = validate_config(_default_config(repo), schemas / "config.schema.yaml")
+    assert config["segment"]["image_units"] == "mm"
+    subjects = load_subjects(repo / "config" / "subjects.tsv", schemas / "subjects.schema.yaml")
+    assert subjects["demo"]["side"] == "right"
+    assert subjects["demo"]["height_m"] == pytest.approx(1.75)
+
+
+def test_wrong_type_names_the_field(repo, schemas):
+    config = _default_config(repo)
+    config["segment"]["bone_threshold_hu"] = "high"
+    with pytest.raises(InputError, match=r"segment\.bone_threshold_hu: expected type number"):
+        validate_config(config, schemas / "config.schema.yaml")
+
+
+def test_out_of_range_value_names_the_field(repo, schemas):
+    config = _default_config(repo)
+    config["segment"]["icp"]["trim_fraction"] = 1.5
+    with pytest.raises(InputError, match=r"segment\.icp\.trim_fraction: expected <= 1\.0"):
+        validate_config(config, schemas / "config.schema.yaml")
+
+
+def test_unknown_config_key_is_rejected(repo, schemas):
+    config = _default_config(repo)
+    config["segment"]["bone_treshold_hu"] = 200
+    with pytest.raises(InputError, match="bone_treshold_hu"):
+        validate_config(config, schemas / "config.schema.yaml")
+
+
+def _write_table(tmp_path, rows):
+    header = "subject_id\tside\tmass_kg\theight_m\timage\n"
+    path = tmp_path / "subjects.tsv"
+    path.write_text(header + "".join("\t".join(r) + "\n" for r in rows))
+    return path
+
+
+def test_missing_required_field(tmp_path, schemas):
+    path = _write_table(tmp_path, [["s1", "right", "70", "1.7", ""]])
+    with pytest.raises(InputError, match=r"row 2 \('s1'\)\.image: expected a value \(required field\)"):
+        load_subjects(path, schemas / "subjects.schema.yaml")
+
+
+def test_height_in_centimetres_is_caught(tmp_path, schemas):
+    path = _write_table(tmp_path, [["s1", "right", "70", "172", "ct.nii.gz"]])
+    with pytest.raises(InputError, match=r"height_m: expected <= 2\.3 \(metres"):
+        load_subjects(path, schemas / "subjects.schema.yaml")
+
+
+def test_non_numeric_mass(tmp_path, schemas):
+    path = _write_table(tmp_path, [["s1", "right", "seventy", "1.7", "ct.nii.gz"]])
+    with pytest.raises(InputError, match=r"mass_kg: expected a number"):
+        load_subjects(path, schemas / "subjects.schema.yaml")
+
+
+def test_bad_side(tmp_path, schemas):
+    path = _write_table(tmp_path, [["s1", "both", "70", "1.7", "ct.nii.gz"]])
+    with pytest.raises(InputError, match=r"side: expected one of \['right', 'left'\]"):
+        load_subjects(path, schemas / "subjects.schema.yaml")
+
+
+def test_unknown_subject_is_named():
+    with pytest.raises(InputError, match=r"run_subjects: .*found nobody"):
+        select_subjects({"demo": {}}, ["nobody"])
+
+
+def test_snakemake_reports_bad_config_in_one_message(repo, tmp_path):
+    """The Snakefile itself refuses a bad config with the field named."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("segment:\n  metal_threshold_hu: 50\n")
+    snakemake = Path(sys.executable).parent / "snakemake"
+    result = subprocess.run([str(snakemake), "-n", "--configfile", str(bad)], cwd=repo,
+                            capture_output=True, text=True)
+    assert result.returncode != 0
+    assert "segment.metal_threshold_hu: expected >= 1000" in (result.stdout + result.stderr)
