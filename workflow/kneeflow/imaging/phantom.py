@@ -330,33 +330,40 @@ def mesh_occupancy(mesh: trimesh.Trimesh, affine_m: np.ndarray, shape: tuple[int
 # ----------------------------------------------------------------------------------------------
 # CT synthesis
 
-def _depth_below_surface(inside: np.ndarray, spacing: np.ndarray, cap_m: float,
+def _depth_below_surface(occ: np.ndarray, spacing: np.ndarray, cap_m: float,
                          pad: tuple[tuple[int, int], ...]) -> np.ndarray:
-    """Distance (m, float32, capped at ``cap_m``) from inside voxel centres to the nearest outside one.
+    """Depth (m, float32, capped at ``cap_m``) of voxel centres below the surface of ``occ >= 0.5``.
 
-    Euclidean distance transform with anisotropic ``sampling=spacing``, computed in slabs along
-    axis 0 with a halo wide enough that all distances below ``cap_m`` are exact. ``pad`` gives
-    the sides to pad with outside voxels (sides not at the edge of the grid).
+    Euclidean distance transform (anisotropic ``sampling=spacing``) to the nearest outside voxel
+    centre, minus the sub-voxel offset (0.5 - f) h of the surface inside that voxel (f its
+    occupancy, h the smallest spacing); 0 for outside voxels. Computed in slabs along axis 0 with
+    a halo wide enough that depths below ``cap_m`` are exact. ``pad`` gives the sides padded with
+    outside voxels (sides not at the edge of the grid).
     """
-    inside_p = np.pad(inside, pad, mode="constant", constant_values=False)
+    occ_p = np.pad(occ, pad, mode="constant", constant_values=0.0)
+    inside_p = occ_p >= 0.5
+    h = float(np.min(spacing))
     n0 = inside_p.shape[0]
-    halo = int(math.ceil(cap_m / spacing[0])) + 1
+    halo = int(math.ceil((cap_m + h) / spacing[0])) + 1
     plane = int(np.prod(inside_p.shape[1:]))
     step = max(1, (1 << 22) // max(plane, 1))
-    depth = np.empty(inside_p.shape, dtype=np.float32)
+    depth = np.zeros(inside_p.shape, dtype=np.float32)
     for s0 in range(0, n0, step):
         s1 = min(n0, s0 + step)
         a0, a1 = max(0, s0 - halo), min(n0, s1 + halo)
         sub = inside_p[a0:a1]
         if not sub.any():
-            depth[s0:s1] = 0.0
             continue
         if sub.all():
             depth[s0:s1] = cap_m
             continue
-        d = ndimage.distance_transform_edt(sub, sampling=spacing)
-        np.minimum(d[s0 - a0:s1 - a0], cap_m, out=d[s0 - a0:s1 - a0])
-        depth[s0:s1] = d[s0 - a0:s1 - a0]
+        dist, idx = ndimage.distance_transform_edt(sub, sampling=spacing, return_indices=True)
+        keep = slice(s0 - a0, s1 - a0)
+        f_near = occ_p[a0:a1][idx[0][keep], idx[1][keep], idx[2][keep]]
+        d = dist[keep] - (0.5 - f_near) * h
+        d[~sub[keep]] = 0.0
+        np.clip(d, 0.0, cap_m, out=d)
+        depth[s0:s1] = d
     crop = tuple(slice(b, n - a) for (b, a), n in zip(pad, inside_p.shape))
     return depth[crop]
 
@@ -368,12 +375,7 @@ def _material_values(occ: np.ndarray, material: Material, spacing: np.ndarray,
         return float(material.hu)
     h = float(spacing.min())
     thick = material.cortical_thickness_m
-    inside = occ >= 0.5
-    depth = _depth_below_surface(inside, spacing, thick + 2 * h, pad)
-    # surface lies about half a voxel outside the deepest-outside-neighbour distance
-    depth -= 0.5 * h
-    depth[~inside] = 0.0
-    np.maximum(depth, 0.0, out=depth)
+    depth = _depth_below_surface(occ, spacing, thick + 2 * h, pad)
     w = np.clip((thick - depth) / h + 0.5, 0.0, 1.0, out=depth)  # cortical fraction of the voxel
     return material.hu + w * np.float32(material.cortical_hu - material.hu)
 

@@ -35,17 +35,22 @@ def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.n
 def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
                                n_samples: int = 20000, seed: int = 0,
                                exclude_near: list[trimesh.Trimesh] | None = None,
-                               exclude_radius_m: float = 0.0) -> dict:
+                               exclude_radius_m: float = 0.0, point_filter=None) -> dict:
     """Mean and 95th-percentile symmetric surface distance (mm) between two surfaces.
 
     Points are sampled evenly on both surfaces, each measured to the other surface
     (exact point-to-triangle), and pooled. Points within ``exclude_radius_m`` of any
-    mesh in ``exclude_near`` (e.g. metal, which replaces bone) are left out.
+    mesh in ``exclude_near`` (e.g. metal, which replaces bone) are left out, and so are
+    points for which ``point_filter(points) -> bool mask`` is False (e.g. points near the
+    faces of the image volume, where a bone leaves the field of view).
     """
     a = _points_on(mesh_a, n_samples, seed)
     b = _points_on(mesh_b, n_samples, seed + 1)
     keep_a = np.ones(len(a), bool)
     keep_b = np.ones(len(b), bool)
+    if point_filter is not None:
+        keep_a &= point_filter(a)
+        keep_b &= point_filter(b)
     for other in exclude_near or []:
         keep_a &= point_to_surface_distance(a, other) > exclude_radius_m
         keep_b &= point_to_surface_distance(b, other) > exclude_radius_m
@@ -62,3 +67,17 @@ def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
         "points": int(pooled.size),
         "excluded_fraction": float(1 - (keep_a.sum() + keep_b.sum()) / (len(a) + len(b))),
     }
+
+
+def inside_volume_filter(affine_m: np.ndarray, shape, margin_m: float):
+    """A point filter keeping points at least ``margin_m`` inside the image volume's faces."""
+    inverse = np.linalg.inv(affine_m)
+    spacing = np.linalg.norm(np.asarray(affine_m)[:3, :3], axis=0)
+    margin_vox = margin_m / spacing
+    upper = np.asarray(shape, float) - 1.0
+
+    def keep(points: np.ndarray) -> np.ndarray:
+        ijk = points @ inverse[:3, :3].T + inverse[:3, 3]
+        return np.all((ijk >= margin_vox) & (ijk <= upper - margin_vox), axis=1)
+
+    return keep

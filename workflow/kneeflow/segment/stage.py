@@ -20,7 +20,7 @@ from ..meshio import load_mesh, repair_closed_mesh, save_mesh
 from ..provenance import provenance, staged_directory, write_json
 from .labels import (BONES, LABEL_VALUES, AutoSegmentationSettings, LabelMap, auto_segment,
                      load_label_map)
-from .qc import mesh_summary, symmetric_surface_distance
+from .qc import inside_volume_filter, mesh_summary, symmetric_surface_distance
 from .surface import MeshingSettings, nearest_label_partition, structure_surface
 
 log = logging.getLogger("kneeflow.segment")
@@ -185,8 +185,14 @@ def load_cad_meshes(cad_paths: dict[str, str | None], units: str) -> tuple[dict,
     return meshes, reports
 
 
-def surface_distance_qc(meshes: dict, placed: dict, reference_dir, settings: SegmentSettings) -> dict:
-    """Distances to reference meshes ``<reference_dir>/<structure>.stl`` (bones), metal excluded."""
+def surface_distance_qc(meshes: dict, reference_dir, settings: SegmentSettings,
+                        volume: Volume | None = None) -> dict:
+    """Distances to reference meshes ``<reference_dir>/<structure>.stl`` (bones).
+
+    Bone surface within ``qc_metal_exclusion_m`` of the reference metal components is left
+    out (metal replaces bone there), and so is surface within 3 mm of the faces of the image
+    volume (where a bone leaves the field of view and its mesh is capped).
+    """
     reference_dir = Path(reference_dir)
     metal_refs = []
     for component in ("femoral_component", "tibial_tray"):
@@ -201,7 +207,8 @@ def surface_distance_qc(meshes: dict, placed: dict, reference_dir, settings: Seg
         reference = load_mesh(path, units="m", field=f"reference {name}")
         results[name] = symmetric_surface_distance(
             meshes[name], reference, n_samples=settings.qc_samples, seed=settings.seed,
-            exclude_near=metal_refs, exclude_radius_m=settings.qc_metal_exclusion_m)
+            exclude_near=metal_refs, exclude_radius_m=settings.qc_metal_exclusion_m,
+            point_filter=None if volume is None else inside_volume_filter(volume.affine_m, volume.shape, 3e-3))
     return results
 
 
@@ -232,7 +239,7 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
         qc["structures"][name] = {**mesh_summary(mesh), "placed_from_cad": True}
     if reference_dir:
         t0 = time.perf_counter()
-        distances = surface_distance_qc(result.meshes, result.placed, reference_dir, settings)
+        distances = surface_distance_qc(result.meshes, reference_dir, settings, volume)
         for name, values in distances.items():
             qc["structures"][name]["surface_distance_to_reference"] = values
         poses_path = Path(reference_dir) / "poses.json"
@@ -280,5 +287,6 @@ def _pose_errors(poses: dict, reference_poses_path: Path, cad: dict) -> dict:
     for name, pose in poses.items():
         if name in reference and name in cad:
             err = pose_error(pose, np.asarray(reference[name], dtype=float), cad[name])
-            errors[name] = {k: float(v) for k, v in err.items()}
+            errors[name] = {"translation_mm": err["translation_m"] * 1e3,
+                            "rotation_deg": err["rotation_deg"]}
     return errors
