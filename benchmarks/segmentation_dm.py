@@ -51,7 +51,8 @@ def build_dm_phantom(out_dir: Path, spacing_m: float, rotation_deg, half_height_
     frames = {k: np.asarray(v, float) for k, v in pose["frames"].items()}
 
     def in_ground(file_name):
-        return frames[pose["mesh_frames"][file_name]]
+        frame = pose["mesh_frames"][file_name]
+        return frames[frame] if frame in frames else frames[frame.removeprefix("/bodyset/")]
 
     reference = out_dir / "reference"
     cad_dir = out_dir / "cad"

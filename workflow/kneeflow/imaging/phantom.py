@@ -148,7 +148,11 @@ def _check_grid(affine_m, shape) -> tuple[np.ndarray, tuple[int, int, int]]:
 
 
 def _check_supersample(supersample) -> int:
-    if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1 or supersample > 16:
+    try:
+        ok = not isinstance(supersample, bool) and int(supersample) == supersample and 1 <= supersample <= 16
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
         raise InputError(None, "supersample", "an integer from 1 to 16 (rays per voxel edge)",
                          repr(supersample))
     return int(supersample)
@@ -330,40 +334,63 @@ def mesh_occupancy(mesh: trimesh.Trimesh, affine_m: np.ndarray, shape: tuple[int
 # ----------------------------------------------------------------------------------------------
 # CT synthesis
 
+def _bbox(mask: np.ndarray) -> tuple[slice, ...] | None:
+    """Bounding slices of the True voxels of ``mask`` (None if none)."""
+    out = []
+    for ax in range(mask.ndim):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
+        if len(hit) == 0:
+            return None
+        out.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    return tuple(out)
+
+
 def _depth_below_surface(occ: np.ndarray, spacing: np.ndarray, cap_m: float,
                          pad: tuple[tuple[int, int], ...]) -> np.ndarray:
     """Depth (m, float32, capped at ``cap_m``) of voxel centres below the surface of ``occ >= 0.5``.
 
     Euclidean distance transform (anisotropic ``sampling=spacing``) to the nearest outside voxel
     centre, minus the sub-voxel offset (0.5 - f) h of the surface inside that voxel (f its
-    occupancy, h the smallest spacing); 0 for outside voxels. Computed in slabs along axis 0 with
-    a halo wide enough that depths below ``cap_m`` are exact. ``pad`` gives the sides padded with
-    outside voxels (sides not at the edge of the grid).
+    occupancy, h the smallest spacing); 0 for outside voxels. Computed in slabs along the longest
+    axis, each cropped to its inside voxels plus one voxel, with a halo wide enough that depths
+    below ``cap_m`` are exact. ``pad`` gives the sides padded with outside voxels (sides not at
+    the edge of the grid; at the grid edge a cut structure gets no shell).
     """
     occ_p = np.pad(occ, pad, mode="constant", constant_values=0.0)
     inside_p = occ_p >= 0.5
     h = float(np.min(spacing))
-    n0 = inside_p.shape[0]
-    halo = int(math.ceil((cap_m + h) / spacing[0])) + 1
-    plane = int(np.prod(inside_p.shape[1:]))
-    step = max(1, (1 << 22) // max(plane, 1))
-    depth = np.zeros(inside_p.shape, dtype=np.float32)
+    ax = int(np.argmax(inside_p.shape))
+    # work with the slab axis first (views, no copies)
+    occ_t, inside_t = np.moveaxis(occ_p, ax, 0), np.moveaxis(inside_p, ax, 0)
+    sp = np.array([spacing[ax]] + [spacing[a] for a in range(3) if a != ax])
+    depth_t = np.zeros(inside_t.shape, dtype=np.float32)
+    n0 = inside_t.shape[0]
+    halo = int(math.ceil((cap_m + h) / sp[0])) + 1
+    step = max(4 * halo, (1 << 22) // max(int(np.prod(inside_t.shape[1:])), 1))
     for s0 in range(0, n0, step):
         s1 = min(n0, s0 + step)
         a0, a1 = max(0, s0 - halo), min(n0, s1 + halo)
-        sub = inside_p[a0:a1]
-        if not sub.any():
+        box = _bbox(inside_t[a0:a1])
+        if box is None:
             continue
+        # one outside voxel around the inside voxels (the array edge counts as inside-continuing)
+        box = tuple(slice(max(b.start - 1, 0), min(b.stop + 1, n)) for b, n in
+                    zip(box, inside_t[a0:a1].shape))
+        box = (slice(0, a1 - a0),) + box[1:]
+        sub = np.ascontiguousarray(inside_t[a0:a1][box])
         if sub.all():
-            depth[s0:s1] = cap_m
+            depth_t[s0:s1][(slice(None),) + box[1:]] = cap_m
             continue
-        dist, idx = ndimage.distance_transform_edt(sub, sampling=spacing, return_indices=True)
+        dist, idx = ndimage.distance_transform_edt(sub, sampling=sp, return_indices=True)
         keep = slice(s0 - a0, s1 - a0)
-        f_near = occ_p[a0:a1][idx[0][keep], idx[1][keep], idx[2][keep]]
-        d = dist[keep] - (0.5 - f_near) * h
+        occ_sub = occ_t[a0:a1][box]
+        f_near = occ_sub[idx[0][keep], idx[1][keep], idx[2][keep]]
+        d = dist[keep]
+        d -= (0.5 - f_near) * h
         d[~sub[keep]] = 0.0
         np.clip(d, 0.0, cap_m, out=d)
-        depth[s0:s1] = d
+        depth_t[s0:s1][(slice(None),) + box[1:]] = d
+    depth = np.moveaxis(depth_t, 0, ax)
     crop = tuple(slice(b, n - a) for (b, a), n in zip(pad, inside_p.shape))
     return depth[crop]
 
@@ -418,10 +445,16 @@ def _compose(structures, affine_m, shape, background_hu, psf_sigma_m, noise_hu, 
         value = _material_values(occ, material, spacing, pad)
         timings["cortical_s"] += time.perf_counter() - t
         view = image[slices]
-        view += occ * (np.float32(value) - view) if np.isscalar(value) else occ * (value - view)
+        if np.isscalar(value):
+            value = np.float32(value) - view
+        else:
+            value -= view
+        value *= occ
+        view += value  # painter's rule: I = I (1 - f) + f HU
+        del occ, value
     if psf_sigma_m > 0:
         t = time.perf_counter()
-        image = ndimage.gaussian_filter(image, sigma=tuple(psf_sigma_m / spacing), mode="nearest")
+        ndimage.gaussian_filter(image, sigma=tuple(psf_sigma_m / spacing), mode="nearest", output=image)
         timings["psf_s"] = time.perf_counter() - t
     if noise_hu > 0:
         t = time.perf_counter()
@@ -540,9 +573,14 @@ def run_phantom_ct(specs: list[tuple[str, str, str]], out_path, spacing_m: float
                                     paths=paths)
     timings.update(comp_t)
     t = time.perf_counter()
-    data = np.clip(np.rint(volume.data), HU_STORE_MIN, HU_STORE_MAX).astype(np.int16)
+    hu = volume.data  # ours: round and clip in place, then one int16 copy
+    np.rint(hu, out=hu)
+    np.clip(hu, HU_STORE_MIN, HU_STORE_MAX, out=hu)
+    data = hu.astype(np.int16)
+    del hu
+    volume.data = data
     hu_range = [int(data.min()), int(data.max())]
-    save_volume(Volume(data=data, affine_m=volume.affine_m), out_path)
+    save_volume(volume, out_path)
     timings["save_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
     for entry, stats in zip(poses, info):

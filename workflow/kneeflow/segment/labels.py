@@ -63,6 +63,7 @@ class AutoSegmentationSettings:
     separation_depth_m: float = 2.5e-3
     min_bone_volume_m3: float = 1.0e-6
     min_metal_volume_m3: float = 0.3e-6
+    working_spacing_m: float = 1.0e-3
 
 
 @dataclass
@@ -178,17 +179,94 @@ def _touching(a: np.ndarray, b: np.ndarray, iterations: int) -> int:
     return int(np.count_nonzero(ndimage.binary_dilation(a, iterations=iterations) & b))
 
 
+def downsample_mean(volume: Volume, factor: int) -> Volume:
+    """Block-mean downsampling by an integer ``factor`` (edges padded by replication), affine kept exact."""
+    if factor <= 1:
+        return Volume(np.asarray(volume.data, dtype=np.float32), volume.affine_m.copy())
+    data = np.asarray(volume.data, dtype=np.float32)
+    pad = [(0, (-n) % factor) for n in data.shape]
+    data = np.pad(data, pad, mode="edge")
+    n = [s // factor for s in data.shape]
+    low = data.reshape(n[0], factor, n[1], factor, n[2], factor).mean(axis=(1, 3, 5), dtype=np.float32)
+    affine = volume.affine_m.copy()
+    affine[:3, :3] = volume.affine_m[:3, :3] * factor
+    affine[:3, 3] = volume.affine_m[:3, :3] @ np.full(3, (factor - 1) / 2.0) + volume.affine_m[:3, 3]
+    return Volume(low, affine)
+
+
+def upsample_nearest(labels_low: np.ndarray, factor: int, shape) -> np.ndarray:
+    """Nearest-neighbour upsampling of a low-resolution array back to ``shape``."""
+    if factor <= 1:
+        return labels_low
+    up = labels_low
+    for axis in range(3):
+        up = np.repeat(up, factor, axis=axis)
+    return up[: shape[0], : shape[1], : shape[2]]
+
+
 def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmentationSettings(),
                  path=None) -> LabelMap:
-    """Label femur, tibia, patella, fibula and the metal components of a knee CT (HU)."""
-    ct = np.asarray(volume.data, dtype=np.float32)
+    """Label femur, tibia, patella, fibula and the metal components of a knee CT (HU).
+
+    Labelling runs on a ~1 mm working grid (block mean of the CT), which is ample for
+    deciding which voxel belongs to which structure; the labels are then brought back
+    to the image grid and refined there by the thresholds. Surfaces are not taken from
+    these labels but from the full-resolution intensities (:mod:`.surface`).
+    """
+    ct_full = np.asarray(volume.data)
+    if not np.any(ct_full > settings.bone_threshold_hu):
+        raise InputError(path, "image intensities",
+                         f"a CT in Hounsfield units with bone above {settings.bone_threshold_hu:g} HU",
+                         f"maximum {float(ct_full.max()):g}")
+    factor = max(1, int(round(settings.working_spacing_m / volume.spacing_m.min())))
+    low = downsample_mean(volume, factor)
+    labels_low, notes = _label_working_grid(low, settings, path)
+    labels = refine_labels(volume, labels_low, factor, settings)
+    present = set(np.unique(labels).tolist()) - {0}
+    names = {v: n for n, v in LABEL_VALUES.items() if v in present}
+    if factor > 1:
+        notes.append(f"labelling on a {factor}x coarser working grid, refined at full resolution")
+    return LabelMap(labels=labels, names=names, notes=notes)
+
+
+def refine_labels(volume: Volume, labels_low: np.ndarray, factor: int,
+                  settings: AutoSegmentationSettings) -> np.ndarray:
+    """Full-resolution labels: the working-grid interior, plus boundary voxels above the class threshold."""
+    ct = np.asarray(volume.data)
+    if factor <= 1:
+        return labels_low.astype(np.uint8)
+    low_spacing = volume.spacing_m * factor
+    partition_low = nearest_label_partition_low(labels_low, low_spacing, 2.0 * low_spacing.max())
+    interior_low = np.zeros_like(labels_low)
+    for value in np.unique(labels_low):
+        if value == 0:
+            continue
+        core = ndimage.binary_erosion(labels_low == value)
+        interior_low[core] = value
+    partition = upsample_nearest(partition_low, factor, ct.shape)
+    labels = upsample_nearest(interior_low, factor, ct.shape).astype(np.uint8)
+    metal_values = [LABEL_VALUES[n] for n in METAL_COMPONENTS]
+    is_metal = np.isin(partition, metal_values)
+    above = np.where(is_metal, ct > settings.metal_threshold_hu, ct > settings.bone_threshold_hu)
+    boundary = (labels == 0) & (partition > 0) & above
+    labels[boundary] = partition[boundary]
+    return labels
+
+
+def nearest_label_partition_low(labels: np.ndarray, spacing_m, max_distance_m: float) -> np.ndarray:
+    """Every voxel within ``max_distance_m`` of a label gets the nearest label (0 beyond)."""
+    distance, (ii, jj, kk) = ndimage.distance_transform_edt(labels == 0, sampling=spacing_m,
+                                                            return_indices=True)
+    partition = labels[ii, jj, kk]
+    partition[distance > max_distance_m] = 0
+    return partition
+
+
+def _label_working_grid(volume: Volume, settings: AutoSegmentationSettings, path) -> tuple[np.ndarray, list]:
+    ct = volume.data
     voxel_m3 = _voxel_volume_m3(volume)
     spacing = volume.spacing_m
     notes: list[str] = []
-    if not np.any(ct > settings.bone_threshold_hu):
-        raise InputError(path, "image intensities",
-                         f"a CT in Hounsfield units with bone above {settings.bone_threshold_hu:g} HU",
-                         f"maximum {float(ct.max()):g}")
     labels = np.zeros(ct.shape, dtype=np.uint8)
 
     # 1. metal
@@ -197,8 +275,8 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
     metal = np.isin(metal_lab, metal_keep)
 
     # 2. bone: above threshold, away from metal blooming, holes filled
-    near_metal = ndimage.distance_transform_edt(~metal, sampling=spacing) <= settings.metal_exclusion_m \
-        if metal.any() else np.zeros_like(metal)
+    reach = max(1, int(np.ceil(settings.metal_exclusion_m / spacing.min())))
+    near_metal = ndimage.binary_dilation(metal, iterations=reach) if metal.any() else metal
     bone = (ct > settings.bone_threshold_hu) & ~near_metal
     bone = ndimage.binary_opening(bone, iterations=1)
     bone = _fill_holes_per_slice_and_3d(bone)
@@ -226,12 +304,16 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
     regions = watershed(-depth, markers, mask=bone)
 
     # 4. name the regions by anatomy
+    def stats(region_ids):
+        ijk = {r: np.argwhere(regions == r) for r in region_ids}
+        points = {r: volume.index_to_world(ijk[r][:: max(1, len(ijk[r]) // 20000)]) for r in region_ids}
+        sizes = {r: len(ijk[r]) for r in region_ids}
+        extents = {r: _principal_extents(points[r]) for r in region_ids}
+        elongation = {r: extents[r][0] / max(extents[r][1], 1e-9) for r in region_ids}
+        return sizes, elongation
+
     region_ids = [r for r in range(1, next_label) if np.any(regions == r)]
-    ijk = {r: np.argwhere(regions == r) for r in region_ids}
-    points = {r: volume.index_to_world(ijk[r][:: max(1, len(ijk[r]) // 20000)]) for r in region_ids}
-    sizes = {r: len(ijk[r]) for r in region_ids}
-    extents = {r: _principal_extents(points[r]) for r in region_ids}
-    elongation = {r: extents[r][0] / max(extents[r][1], 1e-9) for r in region_ids}
+    sizes, elongation = stats(region_ids)
     by_size = sorted(region_ids, key=lambda r: -sizes[r])
     long_bones = [r for r in by_size if elongation[r] > 1.8][:2]
     if len(long_bones) < 2:
@@ -239,17 +321,36 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
                          "two long bones (femur and tibia) in the field of view",
                          f"{len(long_bones)} elongated bone region(s)")
     others = [r for r in by_size if r not in long_bones]
+
+    def find_fibula(candidates):
+        for r in candidates:
+            if elongation[r] > 2.5 and any(_touching(regions == a, regions == r, 3) for a in long_bones):
+                return r
+        return None
+
+    fibula = find_fibula(others)
+    if fibula is None:
+        # the fibula head may be fused with the tibia at the proximal tibiofibular joint: split
+        # a long bone whose cross-sections show two separate bones over a long stretch
+        for candidate in long_bones:
+            split = split_fused_bones(regions == candidate, depth, volume, settings)
+            if split is not None:
+                new_id = int(regions.max()) + 1
+                regions[split] = new_id
+                notes.append("a bone fused with a long bone at a joint was split by cross-sections "
+                             "and a distance-transform watershed")
+                region_ids.append(new_id)
+                sizes, elongation = stats(region_ids)
+                by_size = sorted(region_ids, key=lambda r: -sizes[r])
+                others = [r for r in by_size if r not in long_bones]
+                fibula = find_fibula(others)
+                if fibula is not None:
+                    break
     contact = {(a, b): _touching(regions == a, regions == b, 3) for a in long_bones for b in others}
-    fibula = None
-    for r in others:
-        if elongation[r] > 2.5 and max(contact[(a, r)] for a in long_bones) > 0:
-            fibula = r
-            break
     if fibula is not None:
         tibia = max(long_bones, key=lambda a: contact[(a, fibula)])
         femur = [a for a in long_bones if a != tibia][0]
     else:
-        # no fibula in view: the femur is the long bone next to the patella-like compact piece
         compact = [r for r in others if elongation[r] <= 2.5]
         if compact:
             femur = max(long_bones, key=lambda a: contact[(a, compact[0])])
@@ -260,7 +361,7 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
         tibia = [a for a in long_bones if a != femur][0]
     patella = None
     for r in others:
-        if r != fibula and elongation[r] <= 2.5 and sizes[r] * voxel_m3 > 3e-6:
+        if r != fibula and elongation[r] <= 2.5 and sizes[r] * voxel_m3 > 3e-6 and contact[(femur, r)] >= 0:
             patella = r
             break
     named = {"femur": femur, "tibia": tibia}
@@ -268,7 +369,6 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
         named["patella"] = patella
     if fibula is not None:
         named["fibula"] = fibula
-    # small leftovers join the bone they touch most, else are dropped
     for r in others:
         if r in (patella, fibula):
             continue
@@ -295,9 +395,78 @@ def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmen
                          "tibia or patella and was ignored")
             continue
         labels[piece] = LABEL_VALUES[name]
-    present = set(np.unique(labels).tolist()) - {0}
-    names = {v: n for n, v in LABEL_VALUES.items() if v in present}
-    return LabelMap(labels=labels, names=names, notes=notes)
+    return labels, notes
+
+
+def split_fused_bones(region: np.ndarray, depth: np.ndarray, volume: Volume,
+                      settings: AutoSegmentationSettings, slab_m: float = 2e-3,
+                      min_stretch_m: float = 25e-3) -> np.ndarray | None:
+    """Split off a second bone fused to ``region`` at one end (e.g. the fibula head at the tibia).
+
+    The region is cut into slabs across its principal axis; where a slab holds two separate
+    pieces of bone, over a stretch of at least ``min_stretch_m``, the pieces in that stretch
+    are markers of two bones, grown back over the whole region by a watershed on the
+    inverted distance transform. Returns the mask of the smaller, elongated bone, or None.
+    """
+    from skimage.segmentation import watershed
+
+    ijk = np.argwhere(region)
+    if len(ijk) < 100:
+        return None
+    points = volume.index_to_world(ijk)
+    centre = points.mean(axis=0)
+    _, vectors = np.linalg.eigh(np.cov((points - centre)[:: max(1, len(points) // 50000)].T))
+    axis = vectors[:, -1]
+    t = (points - centre) @ axis
+    slab = np.floor((t - t.min()) / slab_m).astype(np.int64)
+    slab_volume = np.zeros(region.shape, dtype=np.int32)
+    slab_volume[tuple(ijk.T)] = slab + 1
+    voxel_m3 = _voxel_volume_m3(volume)
+    min_piece = int(20e-6 * slab_m / voxel_m3)  # 20 mm^2 cross-section
+    split_slabs = []
+    lo = np.maximum(ijk.min(axis=0), 0)
+    hi = ijk.max(axis=0) + 1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    sub = slab_volume[box]
+    for s in range(int(slab.max()) + 1):
+        pieces, count = ndimage.label(sub == s + 1)
+        if count < 2:
+            continue
+        sizes = np.bincount(pieces.ravel())[1:]
+        if np.count_nonzero(sizes >= min_piece) >= 2:
+            split_slabs.append(s)
+    if not split_slabs:
+        return None
+    # the longest run of consecutive split slabs
+    runs, current = [], [split_slabs[0]]
+    for s in split_slabs[1:]:
+        if s == current[-1] + 1:
+            current.append(s)
+        else:
+            runs.append(current)
+            current = [s]
+    runs.append(current)
+    run = max(runs, key=len)
+    if len(run) * slab_m < min_stretch_m:
+        return None
+    zone = np.zeros(region.shape, bool)
+    zone[box] = (sub >= run[0] + 1) & (sub <= run[-1] + 1)
+    markers, count = ndimage.label(zone)
+    sizes = np.bincount(markers.ravel())[1:]
+    order = np.argsort(sizes)[::-1]
+    if count < 2 or sizes[order[1]] < min_piece * len(run) // 2:
+        return None
+    two = np.zeros_like(markers)
+    two[markers == order[0] + 1] = 1
+    two[markers == order[1] + 1] = 2
+    grown = np.zeros_like(markers)
+    grown[box] = watershed(-depth[box], two[box], mask=region[box])
+    smaller = grown == 2
+    pts = volume.index_to_world(np.argwhere(smaller)[::50])
+    ext = _principal_extents(pts)
+    if ext[0] / max(ext[1], 1e-9) <= 2.5:
+        return None
+    return smaller
 
 
 def _fill_holes_per_slice_and_3d(mask: np.ndarray) -> np.ndarray:

@@ -26,10 +26,31 @@ def _points_on(mesh: trimesh.Trimesh, n_samples: int, seed: int) -> np.ndarray:
     return points
 
 
-def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    """Unsigned distance (m) from each point to the nearest point of the mesh surface (exact)."""
-    _, distance, _ = trimesh.proximity.closest_point(mesh, points)
-    return np.asarray(distance)
+def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh, candidates: int = 12,
+                              chunk: int = 50000) -> np.ndarray:
+    """Unsigned distance (m) from each point to the mesh surface.
+
+    Exact point-to-triangle distances (trimesh) over the ``candidates`` triangles whose
+    centroids are nearest the point (a KD-tree), which contain the closest triangle on any
+    reasonably uniform mesh; memory stays bounded for points far from the mesh.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=float)
+    if len(points) == 0:
+        return np.zeros(0)
+    tree = cKDTree(mesh.triangles_center)
+    k = min(candidates, len(mesh.faces))
+    triangles = mesh.triangles
+    out = np.empty(len(points))
+    for start in range(0, len(points), chunk):
+        block = points[start:start + chunk]
+        _, index = tree.query(block, k=k)
+        index = index.reshape(len(block), k)
+        nearest = trimesh.triangles.closest_point(triangles[index.ravel()], np.repeat(block, k, axis=0))
+        distance = np.linalg.norm(nearest - np.repeat(block, k, axis=0), axis=1).reshape(len(block), k)
+        out[start:start + chunk] = distance.min(axis=1)
+    return out
 
 
 def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,

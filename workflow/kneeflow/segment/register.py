@@ -47,6 +47,8 @@ MIN_CORRESPONDENCES = 12
 SCREEN_SAMPLES = 1000
 SCREEN_ITERATIONS = 30
 SCREEN_TOLERANCE_M = 1e-6
+#: Longest cycle of poses (discrete correspondence switching) recognised as convergence.
+CYCLE_MAX_LENGTH = 4
 
 
 @dataclass
@@ -123,6 +125,8 @@ def _centroid_and_axes(mesh: trimesh.Trimesh, volumetric: bool) -> tuple[np.ndar
                                                   skip_inertia=False)
         centre = np.asarray(props["center_mass"], dtype=float)
         inertia = np.asarray(props["inertia"], dtype=float)
+        if float(props["volume"]) < 0.0:  # inside-out winding: same centroid, negated tensor
+            inertia = -inertia
         moments, vectors = np.linalg.eigh(inertia)
         # eigh of the inertia tensor gives ascending moments: column 0 = axis of least inertia
         return centre, vectors
@@ -138,7 +142,19 @@ def _centroid_and_axes(mesh: trimesh.Trimesh, volumetric: bool) -> tuple[np.ndar
 
 
 def _is_solid(mesh: trimesh.Trimesh) -> bool:
-    return bool(mesh.is_watertight) and float(mesh.volume) > 0.0
+    """Closed mesh with non-zero enclosed volume (either winding: the inertia is sign-corrected)."""
+    return bool(mesh.is_watertight) and abs(float(mesh.volume)) > 0.0
+
+
+def _is_inside_out(mesh: trimesh.Trimesh) -> bool:
+    """True for a closed mesh whose faces are wound so that its normals point inwards."""
+    return bool(mesh.is_watertight) and float(mesh.volume) < 0.0
+
+
+def _rms_motion(pose_a: np.ndarray, pose_b: np.ndarray, points: np.ndarray) -> float:
+    """RMS distance between ``points`` mapped by two poses."""
+    d = _apply(pose_a, points) - _apply(pose_b, points)
+    return float(np.sqrt((d ** 2).sum(axis=1).mean()))
 
 
 def _volume_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -180,9 +196,13 @@ class _TargetSurface:
 
     def __init__(self, target: trimesh.Trimesh, count: int, seed: int):
         pts, nrm = sample_surface(target, count, seed=seed + 7919)
+        vnrm = np.asarray(target.vertex_normals, dtype=float)
+        if _is_inside_out(target):
+            # e.g. marching cubes with the other gradient convention: make the normals outward
+            nrm, vnrm = -nrm, -vnrm
         # the vertices are exact surface points too; give them the area-weighted vertex normals
         self.points = np.vstack([pts, np.asarray(target.vertices, dtype=float)])
-        self.normals = np.vstack([nrm, np.asarray(target.vertex_normals, dtype=float)])
+        self.normals = np.vstack([nrm, vnrm])
         self.tree = cKDTree(self.points)
 
     def correspond(self, points: np.ndarray, normals: np.ndarray):
@@ -225,8 +245,11 @@ def icp(cad: trimesh.Trimesh, target: trimesh.Trimesh, initial_pose: np.ndarray,
       ``min sum (n . (p + w x p + t - q))^2`` for the rotation vector ``w`` and translation ``t``,
       and applies the exact rotation ``exp(w)``.
 
-    It stops when the RMS displacement of the CAD samples in one step is below ``tolerance_m``
-    (``converged=True``) or after ``max_iterations``.
+    It stops (``converged=True``) when the RMS displacement of the CAD samples in one step is below
+    ``tolerance_m``, or when the iteration returns to within ``tolerance_m`` of a pose of 2 to
+    ``CYCLE_MAX_LENGTH`` steps before (a limit cycle of the discrete correspondences; the pose of
+    the cycle with the lowest trimmed RMS is kept); otherwise after ``max_iterations``
+    (``converged=False``).
     """
     _check_mesh(cad, "cad")
     _check_mesh(target, "target")
@@ -245,6 +268,8 @@ def icp(cad: trimesh.Trimesh, target: trimesh.Trimesh, initial_pose: np.ndarray,
 
     converged = False
     iterations = 0
+    history: list[np.ndarray] = []   # poses at which correspondences were computed
+    history_rms: list[float] = []
     for iterations in range(1, int(max_iterations) + 1):
         p = _apply(pose, src_pts)
         pn = src_nrm @ pose[:3, :3].T
@@ -252,6 +277,8 @@ def icp(cad: trimesh.Trimesh, target: trimesh.Trimesh, initial_pose: np.ndarray,
         keep = _trim(r, ok, trim_fraction)
         if keep.sum() < MIN_CORRESPONDENCES:
             break
+        history.append(pose)
+        history_rms.append(float(np.sqrt(np.mean(r[keep] ** 2))))
         pk, nk, rk = p[keep], n[keep], r[keep]
         centre = pk.mean(axis=0)  # linearise about the centroid for conditioning
         a = np.hstack([np.cross(pk - centre, nk), nk])
@@ -265,8 +292,16 @@ def icp(cad: trimesh.Trimesh, target: trimesh.Trimesh, initial_pose: np.ndarray,
         step[:3, :3] = step_rot
         step[:3, 3] = centre + t - step_rot @ centre
         pose = step @ pose
-        disp = _apply(step, p) - p
-        if np.sqrt((disp ** 2).sum(axis=1).mean()) < tolerance_m:
+        if _rms_motion(step @ history[-1], history[-1], src_pts) < tolerance_m:
+            converged = True
+            break
+        # discrete correspondences can make the iteration cycle between a few nearby poses:
+        # a return to a pose of 2..CYCLE_MAX_LENGTH steps ago is convergence; keep the best pose
+        cycle = next((lag for lag in range(2, CYCLE_MAX_LENGTH + 1) if len(history) >= lag
+                      and _rms_motion(pose, history[-lag], src_pts) < tolerance_m), None)
+        if cycle is not None:
+            members = range(len(history) - cycle, len(history))
+            pose = history[min(members, key=lambda i: history_rms[i])]
             converged = True
             break
 

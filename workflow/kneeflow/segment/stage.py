@@ -30,8 +30,10 @@ log = logging.getLogger("kneeflow.segment")
 REGISTERED_COMPONENTS = ("femoral_component", "tibial_tray", "patellar_component")
 ASSEMBLED_COMPONENTS = {"tibial_insert": "tibial_tray"}
 
+#: Decimation targets; 0 = keep every marching-cubes face (the segmented metal is only the
+#: registration target, so it keeps full detail; the placed CAD is what later stages use).
 DEFAULT_FACE_COUNTS = {"femur": 20000, "tibia": 20000, "patella": 8000, "fibula": 8000,
-                       "femoral_component": 12000, "tibial_tray": 8000, "patellar_component": 4000}
+                       "femoral_component": 0, "tibial_tray": 0, "patellar_component": 0}
 
 
 @dataclass
@@ -108,7 +110,7 @@ def segment_knee(volume: Volume, cad: dict[str, trimesh.Trimesh], settings: Segm
     for value, name in sorted(label_map.names.items()):
         if name in meshes:
             continue
-        mesh_settings = MeshingSettings(face_count=settings.face_counts.get(name, 20000),
+        mesh_settings = MeshingSettings(face_count=settings.face_counts.get(name, 0),
                                         taubin_iterations=settings.taubin_iterations)
         log.info("meshing %s", name)
         values = [v for v, n in label_map.names.items() if n == name]

@@ -38,15 +38,29 @@ class MeshingSettings:
     inside_band_m: float = 2.0e-3
     inside_percentile: float = 90.0
     outside_sigma_m: float = 2.0e-3
+    partition_sigma_m: float = 0.5e-3         # smoothing of the structure's region boundary
+    fill_depth_m: float = 1.0e-3             # mask voxels deeper than this are inside (marrow, cancellous)
     iso_mode: str = "half_maximum"          # or "mask" (label mask only, no intensities)
 
 
-def nearest_label_partition(labels: np.ndarray, spacing_m: np.ndarray, max_distance_m: float) -> np.ndarray:
-    """Assign every voxel within ``max_distance_m`` of a label to its nearest label (0 beyond)."""
-    distance, (ii, jj, kk) = ndimage.distance_transform_edt(labels == 0, sampling=spacing_m,
+def nearest_label_partition(labels: np.ndarray, spacing_m: np.ndarray, max_distance_m: float,
+                            working_spacing_m: float = 1.0e-3) -> np.ndarray:
+    """Assign every voxel within ``max_distance_m`` of a label to its nearest label (0 beyond).
+
+    Computed on a grid of about ``working_spacing_m`` (strided samples of the labels) and
+    brought back by nearest neighbour: the partition only decides the gaps between
+    structures; each structure's own voxels are always its own (see :func:`structure_surface`).
+    """
+    factor = max(1, int(round(working_spacing_m / float(np.min(spacing_m)))))
+    coarse = labels[::factor, ::factor, ::factor]
+    distance, (ii, jj, kk) = ndimage.distance_transform_edt(coarse == 0, sampling=np.asarray(spacing_m) * factor,
                                                             return_indices=True)
-    partition = labels[ii, jj, kk]
+    partition = coarse[ii, jj, kk]
     partition[distance > max_distance_m] = 0
+    if factor > 1:
+        for axis in range(3):
+            partition = np.repeat(partition, factor, axis=axis)
+        partition = partition[: labels.shape[0], : labels.shape[1], : labels.shape[2]]
     return partition
 
 
@@ -62,7 +76,8 @@ def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray,
     hi = np.minimum(np.argwhere(mask).max(axis=0) + pad_vox + 1, np.array(mask.shape))
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
     mask_box = mask[box]
-    region = partition[box] == value
+    labels_box = labels[box]
+    region = ((partition[box] == value) | mask_box) & ((labels_box == 0) | mask_box)
     info: dict = {}
     if settings.iso_mode == "mask":
         field = ndimage.gaussian_filter(mask_box.astype(np.float32), 0.5)
@@ -70,8 +85,8 @@ def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray,
         info["iso_mode"] = "mask"
     else:
         ct = np.asarray(volume.data[box], dtype=np.float32)
-        outside_dist = ndimage.distance_transform_edt(~mask_box, sampling=spacing)
-        inside_dist = ndimage.distance_transform_edt(mask_box, sampling=spacing)
+        outside_dist = _band_distance(~mask_box, spacing)
+        inside_dist = ndimage.distance_transform_edt(mask_box, sampling=spacing)  # exact: sets the fill
         inner_band = mask_box & (inside_dist <= settings.inside_band_m)
         edge_hu = float(np.percentile(ct[inner_band], settings.inside_percentile))
         outer_band = (outside_dist >= settings.outside_band_m[0]) & (outside_dist <= settings.outside_band_m[1])
@@ -84,9 +99,12 @@ def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray,
         iso = 0.5 * (edge_hu + outside_hu)
         # voxels of other structures never count as inside this one
         low = float(min(ct.min(), fallback)) - 1.0
-        field = np.where(region, ct, np.minimum(ct, low))
+        # (a smooth weight, not a cliff, so the partition's blocky boundary leaves no slivers)
+        weight_in = ndimage.gaussian_filter(region.astype(np.float32), settings.partition_sigma_m / spacing)
+        weight_in = np.where(mask_box, 1.0, weight_in)
+        field = low + (ct - low) * weight_in
         # keep the inside of the structure inside even where noise dips below the level
-        deep = mask_box & (inside_dist > settings.inside_band_m + 1e-3)
+        deep = mask_box & (inside_dist > settings.fill_depth_m)
         field = np.where(deep, np.maximum(field, iso + 1.0), field)
         info.update(iso_mode="half_maximum", edge_hu=edge_hu,
                     outside_hu_median=float(np.median(outside_hu[outer_band])) if outer_band.any() else None,
@@ -108,6 +126,21 @@ def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray,
     return mesh, info
 
 
+def _band_distance(mask: np.ndarray, spacing_m: np.ndarray, working_spacing_m: float = 1.0e-3) -> np.ndarray:
+    """Distance (m) from each voxel of ``mask`` to the nearest voxel outside it, on a ~1 mm grid.
+
+    Only used to define bands a millimetre or more wide, so the coarse grid (and its
+    half-voxel offset) is ample and keeps the cost a fraction of a full-resolution EDT.
+    """
+    factor = max(1, int(round(working_spacing_m / float(np.min(spacing_m)))))
+    if factor == 1:
+        return ndimage.distance_transform_edt(mask, sampling=spacing_m)
+    coarse = ndimage.distance_transform_edt(mask[::factor, ::factor, ::factor], sampling=spacing_m * factor)
+    for axis in range(3):
+        coarse = np.repeat(coarse, factor, axis=axis)
+    return coarse[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
+
+
 def _largest_closed_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     parts = mesh.split(only_watertight=False)
     if len(parts) <= 1:
@@ -118,21 +151,56 @@ def _largest_closed_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _decimate_closed(mesh: trimesh.Trimesh, face_count: int) -> trimesh.Trimesh:
-    """Quadric decimation that keeps the mesh closed (retries more gently when it would not)."""
+    """Quadric decimation that keeps the mesh closed and its volume (retries more gently).
+
+    A result is accepted when it is one closed, consistently wound component whose volume is
+    within 1 % of the input's; otherwise the target is raised, and after four tries the
+    undecimated mesh is returned.
+    """
     target = face_count
+    volume = abs(mesh.volume)
     for _attempt in range(4):
         candidate = mesh.simplify_quadric_decimation(face_count=target)
         candidate.merge_vertices()
         candidate.update_faces(candidate.nondegenerate_faces())
         candidate.remove_unreferenced_vertices()
-        candidate = _largest_closed_component(candidate)
+        parts = candidate.split(only_watertight=False)
+        if len(parts) > 1:
+            candidate = max(parts, key=lambda p: len(p.faces))
+        if not candidate.is_watertight:
+            trimesh.repair.fill_holes(candidate)
         if candidate.is_watertight and candidate.is_winding_consistent:
             if candidate.volume < 0:
                 candidate.invert()
-            return candidate
-        trimesh.repair.fill_holes(candidate)
-        if candidate.is_watertight:
-            trimesh.repair.fix_normals(candidate)
-            return candidate
+            if abs(candidate.volume - volume) <= 0.01 * volume:
+                return candidate
         target = int(target * 1.3)
-    return mesh
+    return _manifold_simplify(mesh, face_count)
+
+
+def _manifold_simplify(mesh: trimesh.Trimesh, face_count: int,
+                       tolerances_m=(2e-5, 5e-5, 1e-4)) -> trimesh.Trimesh:
+    """Fallback decimation that cannot break manifoldness (manifold3d ``simplify``).
+
+    Used where quadric decimation would pinch the surface into non-manifold edges (thin
+    walls, screw holes). Stops at the first tolerance reaching the face budget, never
+    beyond 0.1 mm.
+    """
+    import manifold3d
+
+    solid = manifold3d.Manifold(manifold3d.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                                                tri_verts=np.asarray(mesh.faces, np.uint32)))
+    if solid.status() != manifold3d.Error.NoError:
+        return mesh
+    best = mesh
+    for tolerance in tolerances_m:
+        simplified = solid.simplify(tolerance).to_mesh()
+        best = trimesh.Trimesh(np.asarray(simplified.vert_properties[:, :3], float),
+                               np.asarray(simplified.tri_verts), process=True)
+        if len(best.faces) <= face_count:
+            break
+    if not best.is_watertight:
+        return mesh
+    if best.volume < 0:
+        best.invert()
+    return best
