@@ -68,6 +68,12 @@ def repair_closed_mesh(mesh: trimesh.Trimesh, path=None, field: str = "mesh",
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.update_faces(mesh.unique_faces())
     mesh.remove_unreferenced_vertices()
+    open_loops = _boundary_loop_sizes(mesh)
+    if open_loops and max(open_loops) > max_hole_edges:
+        raise InputError(path, field, f"a closed surface (holes of at most {max_hole_edges} edges are repaired)",
+                         f"open boundaries of {sorted(open_loops, reverse=True)[:5]} edges")
+    if not report["input_watertight"] and not open_loops:
+        report["actions"].append("merged duplicate vertices and removed degenerate faces")
     parts = mesh.split(only_watertight=False)
     report["input_components"] = len(parts)
     if len(parts) == 0:
@@ -99,8 +105,11 @@ def repair_closed_mesh(mesh: trimesh.Trimesh, path=None, field: str = "mesh",
         if part.volume < 0:
             part.invert()
         fixed.append(part)
-    if report["filled_holes"]:
-        report["actions"].append("filled small holes")
+    if open_loops:
+        report["filled_holes"] = True
+        report["hole_edges"] = sorted(open_loops, reverse=True)
+        report["actions"].append(f"filled small holes ({len(open_loops)} hole(s) of at most "
+                                 f"{max(open_loops)} edges)")
     if len(fixed) > 1:
         fixed = [_union(fixed)]
         report["united_components"] = len(kept)

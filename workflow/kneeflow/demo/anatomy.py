@@ -293,7 +293,8 @@ def condyle_hulls(p: DemoKneeParameters) -> dict[str, trimesh.Trimesh]:
         sign = np.sign(centre[0])
         xc, radius, hw = centre[0], semi[1], semi[0]
         posterior = ellipsoid(centre, semi, subdivisions=sub)
-        facet_y = p.condyle_centre_y_m + 0.75 * radius + 0.5 * p.trochlea_half_depth_m
+        # its anterior surface stays ~4 mm behind the trochlea's front, which leads anteriorly
+        facet_y = p.trochlea_centre_y_m + 0.38 * p.trochlea_half_depth_m - 0.25 * radius - 4.0 * mm
         facet = ellipsoid((xc - sign * 2.0 * mm, facet_y, 0.62 * radius + 0.3 * mm),
                           (0.9 * hw, 0.62 * p.trochlea_half_depth_m + 0.25 * radius, 0.58 * radius),
                           subdivisions=sub)

@@ -26,8 +26,8 @@ Method
    radius) to the posterior-condyle surface: the vertices within ``CONDYLE_WINDOW_M`` (30 mm) of
    the distal-most point, posterior to the distal centroid, whose normals point posteriorly and
    not mediolaterally, and whose normal ray leaves the mesh freely (outer surface only: this
-   drops the inner box and pegs of a femoral component). The femoral component replaces the condyles when it is given and is then
-   used instead of the bone. The fit starts from the rough ML axis and a sagittal circle fit,
+   drops the inner box and pegs of a femoral component). The femoral component replaces the
+   condyles when it is given and is then used instead of the bone. The fit starts from the rough ML axis and a sagittal circle fit,
    uses a robust (soft-L1) loss, then drops residuals beyond ``CONDYLE_OUTLIER_SIGMAS`` robust
    SDs and refits by ordinary least squares.
 4. **Epicondyles** -- the most medial and most lateral vertices of the distal femur bone (within
@@ -100,7 +100,16 @@ MIN_OFFSET_M = 2e-3
 
 @dataclass
 class KneeLandmarks:
-    """Knee landmarks and joint frames in the world frame of the input meshes (metres)."""
+    """Knee landmarks and joint frames in the world frame of the input meshes (metres).
+
+    ``femur_frame`` / ``tibia_frame``: 4x4, columns X (anterior), Y (superior), Z (to the
+    subject's right, for both sides), origin; the femur frame's origin is ``knee_centre`` and
+    its Z the condyle axis, the tibia frame's origin ``tibial_plateau_centre`` and its Y the tibial
+    long axis. ``condyle_axis_point`` is the point of the fitted cylinder axis nearest the centroid
+    of the fitted points; ``condyle_axis_direction`` is unit and points to the subject's right;
+    ``condyle_radius_m`` / ``condyle_fit_rms_m`` are the cylinder radius and the area-weighted RMS
+    radial residual of the inlier points. ``tibial_plateau_normal`` is unit and points superior.
+    """
 
     side: str
     femur_frame: np.ndarray
@@ -116,7 +125,7 @@ class KneeLandmarks:
     tibial_plateau_normal: np.ndarray
 
     def transformed(self, transform: np.ndarray) -> "KneeLandmarks":
-        """The same landmarks after a rigid ``transform`` (4x4) of the world frame."""
+        """The same landmarks after a rigid (proper, det +1) ``transform`` (4x4) of the world frame."""
         t = np.asarray(transform, dtype=float)
         rot, off = t[:3, :3], t[:3, 3]
 
