@@ -73,7 +73,7 @@ class DemoKneeParameters:
     patella_half_height_m: float = field(default=21.0 * _MM, metadata=_SIZE)
     patella_half_thickness_m: float = field(default=11.5 * _MM, metadata=_SIZE)
     patella_centre_x_m: float = field(default=4.0 * _MM, metadata=_PLACE)
-    patella_centre_z_m: float = field(default=38.0 * _MM, metadata=_PLACE)
+    patella_centre_z_m: float = field(default=42.0 * _MM, metadata=_PLACE)
     patella_tilt_deg: float = 4.0            # lateral tilt about the long axis
     # --- fibula --------------------------------------------------------------------------
     fibular_head_radius_m: float = field(default=12.5 * _MM, metadata=_SIZE)
@@ -87,7 +87,7 @@ class DemoKneeParameters:
     leg_centre_y_m: float = -5.0 * _MM
     fat_thickness_m: float = 5.0 * _MM
     leg_half_length_m: float = 200.0 * _MM
-    ct_half_length_m: float = 160.0 * _MM    # CT field of view about the joint line, along z
+    ct_half_length_m: float = 155.0 * _MM    # CT field of view about the joint line, along z
     # --- femoral component ---------------------------------------------------------------
     femoral_distal_resection_m: float = 9.0 * _MM
     femoral_posterior_resection_m: float = 9.0 * _MM

@@ -111,7 +111,8 @@ def segment_knee(volume: Volume, cad: dict[str, trimesh.Trimesh], settings: Segm
         if name in meshes:
             continue
         mesh_settings = MeshingSettings(face_count=settings.face_counts.get(name, 0),
-                                        taubin_iterations=settings.taubin_iterations)
+                                        taubin_iterations=settings.taubin_iterations,
+                                        min_component_fraction=1.0 if name in BONES else 0.02)
         log.info("meshing %s", name)
         values = [v for v, n in label_map.names.items() if n == name]
         labels = label_map.labels if len(values) == 1 else np.where(

@@ -39,6 +39,7 @@ class MeshingSettings:
     inside_percentile: float = 90.0
     outside_sigma_m: float = 2.0e-3
     partition_sigma_m: float = 0.5e-3         # smoothing of the structure's region boundary
+    min_component_fraction: float = 1.0      # keep pieces at least this fraction of the largest (1 = largest only)
     fill_depth_m: float = 1.0e-3             # mask voxels deeper than this are inside (marrow, cancellous)
     iso_mode: str = "half_maximum"          # or "mask" (label mask only, no intensities)
 
@@ -114,7 +115,7 @@ def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray,
     verts, faces, _normals, _values = marching_cubes(padded, level=0.0, allow_degenerate=False)
     ijk = verts - 1.0 + lo  # remove the padding offset, back to full-volume indices
     mesh = trimesh.Trimesh(volume.index_to_world(ijk), faces, process=True)
-    mesh = _largest_closed_component(mesh)
+    mesh = _significant_closed_components(mesh, settings.min_component_fraction)
     if mesh.volume < 0:
         mesh.invert()
     raw_faces = len(mesh.faces)
@@ -139,6 +140,22 @@ def _band_distance(mask: np.ndarray, spacing_m: np.ndarray, working_spacing_m: f
     for axis in range(3):
         coarse = np.repeat(coarse, factor, axis=axis)
     return coarse[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
+
+
+def _significant_closed_components(mesh: trimesh.Trimesh, fraction: float) -> trimesh.Trimesh:
+    """The largest closed piece, plus every other closed piece of at least ``fraction`` of its volume.
+
+    Implants can be several solids (a tray and a separate stem); a bone is one.
+    """
+    if fraction >= 1.0:
+        return _largest_closed_component(mesh)
+    parts = [p for p in mesh.split(only_watertight=False) if p.is_watertight]
+    if not parts:
+        return mesh
+    volumes = [abs(p.volume) for p in parts]
+    largest = max(volumes)
+    keep = [p for p, v in zip(parts, volumes) if v >= fraction * largest]
+    return keep[0] if len(keep) == 1 else trimesh.util.concatenate(keep)
 
 
 def _largest_closed_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
