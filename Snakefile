@@ -1,11 +1,13 @@
 # kneeflow: subject-specific knee mechanics, images to prediction.
 # Run: `make run` (or `snakemake --cores 2`). Config: config/config.yaml, config/subjects.tsv.
+from pathlib import Path
+
 from snakemake.utils import min_version
 
 min_version("9.0")
 
 
-configfile: "config/config.yaml"
+configfile: str(Path(workflow.basedir) / "config" / "config.yaml")
 
 
 include: "rules/common.smk"

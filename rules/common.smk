@@ -11,7 +11,10 @@ from kneeflow.errors import InputError
 try:
     validate_config(config, Path(workflow.basedir) / "config/schemas/config.schema.yaml",
                     source="config (config/config.yaml and --configfile)")
-    SUBJECTS = load_subjects(config["subjects"], Path(workflow.basedir) / "config/schemas/subjects.schema.yaml")
+    SUBJECTS_TABLE = Path(config["subjects"])
+    if not SUBJECTS_TABLE.is_absolute() and not SUBJECTS_TABLE.exists():
+        SUBJECTS_TABLE = Path(workflow.basedir) / SUBJECTS_TABLE  # the table shipped with the workflow
+    SUBJECTS = load_subjects(SUBJECTS_TABLE, Path(workflow.basedir) / "config/schemas/subjects.schema.yaml")
     RUN_SUBJECTS = select_subjects(SUBJECTS, config.get("run_subjects"))
 except InputError as error:
     raise WorkflowError(f"kneeflow: {error}") from None

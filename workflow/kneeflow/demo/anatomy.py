@@ -21,7 +21,7 @@ import trimesh
 __all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native",
            "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "leg_envelope", "ellipsoid", "capsule_between",
            "union", "difference", "intersection", "convex_hull", "box", "rotation_xyz_deg",
-           "min_gap", "rigid"]
+           "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold"]
 
 _SIZE = {"vary": "size"}      # scaled by the subject's size and an individual factor
 _PLACE = {"vary": "place"}    # a position: scaled by the subject's size only
@@ -249,6 +249,28 @@ def _manifold(mesh: trimesh.Trimesh):
 
     return Manifold(mesh=Mesh(vert_properties=np.asarray(mesh.vertices, dtype=np.float32),
                               tri_verts=np.asarray(mesh.faces, dtype=np.uint32)))
+
+
+def finalize_mesh(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:
+    """Collapse the sub-micrometre edges booleans leave behind (manifold3d ``simplify``).
+
+    Without this, writing to STL (float32) and reading back (which welds coincident vertices)
+    can pinch a few edges and open the mesh. The result must survive that round trip; the
+    smallest collapse tolerance (1 to 10 micrometres) that achieves it is used.
+    """
+    man = _manifold(mesh)
+    for tolerance_m in (1e-6, 3e-6, 1e-5):
+        out = mesh_from_manifold(man.simplify(tolerance_m))
+        welded = trimesh.Trimesh(out.vertices.astype(np.float32).astype(float), out.faces, process=True)
+        if out.is_watertight and welded.is_watertight:
+            return out
+    raise RuntimeError(f"demo geometry: {what} does not stay closed when written to STL")
+
+
+def mesh_from_manifold(man) -> trimesh.Trimesh:
+    m = man.to_mesh()
+    return trimesh.Trimesh(np.asarray(m.vert_properties[:, :3], dtype=float),
+                           np.asarray(m.tri_verts, dtype=np.int64), process=False)
 
 
 def min_gap(a, b, search_m: float = 0.05) -> float:

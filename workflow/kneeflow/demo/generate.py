@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, femoral_condyles, femur_native, fibula_shape,
+from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, finalize_mesh, femoral_condyles, femur_native, fibula_shape,
                       leg_envelope, min_gap, patella_native, perturb_parameters, rigid, rotation_xyz_deg,
                       tibia_native)
 from .implants import resect_femur, resect_tibia, resurface_patella, tibial_insert
@@ -164,6 +164,8 @@ def build_demo_knee(params: DemoKneeParameters | None = None, seed: int = 0) -> 
     info["button_component_gap_m"] = patellar.gap_m
 
     bones = {"femur": femoral.femur, "tibia": tibial.tibia, "patella": patellar.patella, "fibula": fibula}
+    bones = {name: finalize_mesh(mesh, name) for name, mesh in bones.items()}
+    cad = {name: finalize_mesh(mesh, name) for name, mesh in cad.items()}
     knee = DemoKnee(bones=bones, cad={k: cad[k] for k in COMPONENTS}, poses={k: poses[k] for k in COMPONENTS},
                     envelope=leg_envelope(p), params=p, side="right", seed=seed, nominal_params=nominal,
                     pose_angles_deg=angles, landmarks=_landmarks(p, condyles, femoral, tibial), info=info)

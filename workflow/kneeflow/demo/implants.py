@@ -272,7 +272,10 @@ def tibial_insert(p: DemoKneeParameters, tibial: TibialResult, component_world: 
     ball_inradius = float(np.min(np.einsum("ij,ij->i", sphere.face_normals, ball[sphere.faces[:, 0]])))
     cutters = []
     for (centre, semi, rot), hull in zip(condyles_world, condyle_hulls_world):
-        dish = ellipsoid(np.asarray(centre) + extra * np.array([0.0, 0.0, 1.0]), np.asarray(semi) + gap + extra,
+        # the dish bottom is 0.25 mm deeper than the dilated condyle's, so that the two carving
+        # surfaces cross instead of touching tangentially (which leaves degenerate slivers)
+        dish = ellipsoid(np.asarray(centre) + (extra - 0.25 * _MM) * np.array([0.0, 0.0, 1.0]),
+                         np.asarray(semi) + gap + extra,
                          rot, subdivisions=p.subdivisions + 1)
         pts = (np.asarray(hull.vertices)[:, None, :] + (gap / ball_inradius) * ball[None, :, :]).reshape(-1, 3)
         dilated = _hull_points(pts)
