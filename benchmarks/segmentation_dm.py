@@ -157,6 +157,16 @@ def main(argv=None) -> int:
                            for name in BONE_FILES if name in qc["structures"]}
     figures["automatic_placement_error"] = qc.get("pose_error_to_reference")
 
+    landmarks = json.loads((work / "out" / "segmentation" / "landmarks.json").read_text())
+    pose_file = json.loads((DM / "default_pose.json").read_text())["frames"]
+    figures["landmark_frames_vs_opensim_deg"] = {}
+    for ours, theirs in (("femur_frame", "femur_r"), ("tibia_frame", "tibia_r")):
+        a = np.asarray(landmarks[ours]["matrix"])[:3, :3]
+        b = np.asarray(pose_file[theirs])[:3, :3]
+        figures["landmark_frames_vs_opensim_deg"][ours] = {
+            axis: float(np.degrees(np.arccos(np.clip(a[:, i] @ b[:, i], -1, 1))))
+            for i, axis in enumerate("XYZ")}
+
     truth = json.loads((work / "reference" / "poses.json").read_text())["poses"]
     perturbed = {}
     for name in METAL_FILES:

@@ -20,7 +20,7 @@ import trimesh
 
 __all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native",
            "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "leg_envelope", "ellipsoid", "capsule_between",
-           "union", "difference", "intersection", "convex_hull", "box", "rotation_xyz_deg",
+           "union", "difference", "intersection", "convex_hull", "hull_of_points", "box", "rotation_xyz_deg",
            "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold"]
 
 _SIZE = {"vary": "size"}      # scaled by the subject's size and an individual factor
@@ -217,11 +217,30 @@ def box(lo, hi) -> trimesh.Trimesh:
 
 
 def convex_hull(*meshes: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Convex hull of the vertices of several meshes (qhull), as a closed oriented mesh."""
-    hull = trimesh.convex.convex_hull(np.vstack([m.vertices for m in meshes]))
-    if hull.volume < 0:
-        hull.invert()
-    return hull
+    """Convex hull of the vertices of several meshes, as a closed outward-oriented mesh."""
+    return hull_of_points(np.vstack([m.vertices for m in meshes]))
+
+
+def hull_of_points(points) -> trimesh.Trimesh:
+    """Convex hull (qhull) of points, closed and outward oriented.
+
+    Points are first welded on a 0.1 micrometre grid, and the qhull triangles are used as they
+    are (no further vertex merging), so near-duplicate input points cannot pinch the surface.
+    """
+    from scipy.spatial import ConvexHull
+
+    pts = np.unique(np.round(np.asarray(points, dtype=float), 7), axis=0)
+    hull = ConvexHull(pts)
+    faces = hull.simplices.copy()
+    tri = pts[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", normals, hull.equations[:, :3]) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    used, inverse = np.unique(faces, return_inverse=True)
+    mesh = trimesh.Trimesh(pts[used], inverse.reshape(-1, 3), process=False)
+    if not mesh.is_watertight:
+        raise RuntimeError("demo geometry: a convex hull is not closed")
+    return mesh
 
 
 def _clean(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:

@@ -31,6 +31,7 @@ import numpy as np
 import trimesh
 
 from .anatomy import (DemoKneeParameters, box, capsule_between, convex_hull, difference, ellipsoid,
+                      hull_of_points,
                       intersection, min_gap, rigid, rotation_xyz_deg, union)
 
 __all__ = ["FemoralResult", "TibialResult", "PatellarResult", "resect_femur", "resect_tibia",
@@ -56,15 +57,13 @@ def _largest_body(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int]:
 
 
 def _hull_points(points) -> trimesh.Trimesh:
-    hull = trimesh.convex.convex_hull(np.asarray(points, dtype=float))
-    if hull.volume < 0:
-        hull.invert()
-    return hull
+    return hull_of_points(points)
 
 
 def _ring(centre, radius: float, normal_axis: int, n: int = 64) -> np.ndarray:
     """Points of a circle of ``radius`` about ``centre`` perpendicular to a coordinate axis."""
-    t = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    # half-step phase: no ring vertex lies on the x or y axes or on the keel fins' directions
+    t = (np.arange(n) + 0.5) * (2.0 * np.pi / n)
     a, b = [i for i in range(3) if i != normal_axis]
     pts = np.zeros((n, 3))
     pts[:, a] = radius * np.cos(t)

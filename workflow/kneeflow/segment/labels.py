@@ -315,18 +315,19 @@ def _label_working_grid(volume: Volume, settings: AutoSegmentationSettings, path
     region_ids = [r for r in range(1, next_label) if np.any(regions == r)]
     sizes, elongation = stats(region_ids)
     by_size = sorted(region_ids, key=lambda r: -sizes[r])
-    long_bones = [r for r in by_size if elongation[r] > 1.8][:2]
-    if len(long_bones) < 2:
+    if len(by_size) < 2:
         raise InputError(path, "bone segmentation",
-                         "two long bones (femur and tibia) in the field of view",
-                         f"{len(long_bones)} elongated bone region(s)")
-    others = [r for r in by_size if r not in long_bones]
+                         "two separate long bones (femur and tibia) in the field of view",
+                         f"{len(by_size)} bone region(s) after separation")
+    long_bones = by_size[:2]   # femur and tibia are the two largest bones in any knee scan
+    others = by_size[2:]
 
     def find_fibula(candidates):
-        for r in candidates:
-            if elongation[r] > 2.5 and any(_touching(regions == a, regions == r, 3) for a in long_bones):
-                return r
-        return None
+        """The fibula lies against the tibia (proximal tibiofibular joint) and is elongated."""
+        touching = [(r, max(_touching(regions == a, regions == r, 3) for a in long_bones))
+                    for r in candidates if elongation[r] > 1.5]
+        touching = [(r, c) for r, c in touching if c > 0]
+        return max(touching, key=lambda rc: sizes[rc[0]])[0] if touching else None
 
     fibula = find_fibula(others)
     if fibula is None:
@@ -341,29 +342,24 @@ def _label_working_grid(volume: Volume, settings: AutoSegmentationSettings, path
                              "and a distance-transform watershed")
                 region_ids.append(new_id)
                 sizes, elongation = stats(region_ids)
-                by_size = sorted(region_ids, key=lambda r: -sizes[r])
-                others = [r for r in by_size if r not in long_bones]
+                others = sorted([r for r in region_ids if r not in long_bones], key=lambda r: -sizes[r])
                 fibula = find_fibula(others)
                 if fibula is not None:
                     break
-    contact = {(a, b): _touching(regions == a, regions == b, 3) for a in long_bones for b in others}
+    centroids = {r: volume.index_to_world(np.argwhere(regions == r)[::97].mean(axis=0)[None])[0]
+                 for r in region_ids}
+    compact = [r for r in others if r != fibula and sizes[r] * voxel_m3 > 3e-6]
+    patella = compact[0] if compact else None
     if fibula is not None:
-        tibia = max(long_bones, key=lambda a: contact[(a, fibula)])
+        tibia = max(long_bones, key=lambda a: _touching(regions == a, regions == fibula, 3))
         femur = [a for a in long_bones if a != tibia][0]
-    else:
-        compact = [r for r in others if elongation[r] <= 2.5]
-        if compact:
-            femur = max(long_bones, key=lambda a: contact[(a, compact[0])])
-            notes.append("fibula not found; femur identified from the patella")
-        else:
-            femur = long_bones[0]
-            notes.append("fibula and patella not found; femur taken as the larger long bone")
+    elif patella is not None:
+        femur = min(long_bones, key=lambda a: np.linalg.norm(centroids[a] - centroids[patella]))
         tibia = [a for a in long_bones if a != femur][0]
-    patella = None
-    for r in others:
-        if r != fibula and elongation[r] <= 2.5 and sizes[r] * voxel_m3 > 3e-6 and contact[(femur, r)] >= 0:
-            patella = r
-            break
+        notes.append("fibula not found; femur identified as the long bone nearer the patella")
+    else:
+        femur, tibia = long_bones
+        notes.append("fibula and patella not found; femur taken as the larger long bone")
     named = {"femur": femur, "tibia": tibia}
     if patella is not None:
         named["patella"] = patella
