@@ -208,3 +208,15 @@ def test_run_phantom_ct_unknown_material(tmp_path, sphere):
     message = str(info.value)
     assert "specs[0] material" in message and "'bone'" in message and "'titanium'" in message
     assert not (tmp_path / "ct.nii.gz").exists()
+
+
+def test_point_to_surface_distance_on_sliver_mesh_is_exact():
+    """A box of 12 long triangles: distances equal the analytic ones (no centroid bias)."""
+    import trimesh
+
+    from kneeflow.segment.qc import point_to_surface_distance
+
+    box = trimesh.creation.box(extents=(0.2, 0.02, 0.02))
+    points = np.array([[0.05, 0.0, 0.013], [-0.09, 0.015, 0.0], [0.0, 0.0, 0.0], [0.12, 0.0, 0.0]])
+    expected = np.array([0.003, 0.005, 0.01, 0.02])
+    np.testing.assert_allclose(point_to_surface_distance(points, box), expected, atol=1e-9)

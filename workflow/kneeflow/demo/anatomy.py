@@ -21,7 +21,7 @@ import trimesh
 __all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native",
            "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "leg_envelope", "ellipsoid", "capsule_between",
            "union", "difference", "intersection", "convex_hull", "hull_of_points", "box", "rotation_xyz_deg",
-           "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold"]
+           "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold", "weld_float32"]
 
 _SIZE = {"vary": "size"}      # scaled by the subject's size and an individual factor
 _PLACE = {"vary": "place"}    # a position: scaled by the subject's size only
@@ -270,20 +270,30 @@ def _manifold(mesh: trimesh.Trimesh):
                               tri_verts=np.asarray(mesh.faces, dtype=np.uint32)))
 
 
-def finalize_mesh(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:
-    """Collapse the sub-micrometre edges booleans leave behind (manifold3d ``simplify``).
+def weld_float32(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh as an STL file stores and a reader rebuilds it: float32 vertices, coincident
+    ones welded, faces that collapse to a line or point dropped (process=False)."""
+    v32 = np.asarray(mesh.vertices, dtype=np.float32)
+    unique, inverse = np.unique(v32, axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[np.asarray(mesh.faces)]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = faces[keep]
+    used, remap = np.unique(faces, return_inverse=True)
+    return trimesh.Trimesh(unique[used].astype(float), remap.reshape(-1, 3), process=False)
 
-    Without this, writing to STL (float32) and reading back (which welds coincident vertices)
-    can pinch a few edges and open the mesh. The result must survive that round trip; the
-    smallest collapse tolerance (1 to 10 micrometres) that achieves it is used.
+
+def finalize_mesh(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:
+    """Clean a boolean result so that it survives being written to STL and read back closed.
+
+    Booleans leave sub-micrometre edges behind; they are collapsed (manifold3d ``simplify``,
+    1 micrometre), then vertices are rounded to float32 and welded as an STL reader would,
+    and faces that collapse are dropped. The result must be closed and consistently wound.
     """
-    man = _manifold(mesh)
-    for tolerance_m in (1e-6, 3e-6, 1e-5):
-        out = mesh_from_manifold(man.simplify(tolerance_m))
-        welded = trimesh.Trimesh(out.vertices.astype(np.float32).astype(float), out.faces, process=True)
-        if out.is_watertight and welded.is_watertight:
-            return out
-    raise RuntimeError(f"demo geometry: {what} does not stay closed when written to STL")
+    out = weld_float32(mesh_from_manifold(_manifold(mesh).simplify(1e-6)))
+    reread = trimesh.Trimesh(out.vertices, out.faces, process=True)
+    if not (out.is_watertight and out.is_winding_consistent and reread.is_watertight):
+        raise RuntimeError(f"demo geometry: {what} does not stay closed when written to STL")
+    return out
 
 
 def mesh_from_manifold(man) -> trimesh.Trimesh:

@@ -26,19 +26,29 @@ def _points_on(mesh: trimesh.Trimesh, n_samples: int, seed: int) -> np.ndarray:
     return points
 
 
+def _with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float) -> trimesh.Trimesh:
+    """The same surface with no edge longer than ``max_edge_m`` (CAD-like slivers subdivided)."""
+    if mesh.edges_unique_length.max() <= max_edge_m:
+        return mesh
+    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
 def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh, candidates: int = 12,
-                              chunk: int = 50000) -> np.ndarray:
+                              chunk: int = 50000, max_edge_m: float = 1.5e-3) -> np.ndarray:
     """Unsigned distance (m) from each point to the mesh surface.
 
     Exact point-to-triangle distances (trimesh) over the ``candidates`` triangles whose
-    centroids are nearest the point (a KD-tree), which contain the closest triangle on any
-    reasonably uniform mesh; memory stays bounded for points far from the mesh.
+    centroids are nearest the point (a KD-tree), after subdividing long edges to at most
+    ``max_edge_m`` so that the closest triangle is always among them (slivers of CAD or
+    convex-hull meshes would defeat a centroid search); memory stays bounded.
     """
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, dtype=float)
     if len(points) == 0:
         return np.zeros(0)
+    mesh = _with_short_edges(mesh, max_edge_m)
     tree = cKDTree(mesh.triangles_center)
     k = min(candidates, len(mesh.faces))
     triangles = mesh.triangles
