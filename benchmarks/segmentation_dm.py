@@ -92,23 +92,6 @@ def build_dm_phantom(out_dir: Path, spacing_m: float, rotation_deg, half_height_
             "half_height_mm": half_height_m * 1e3, "phantom_build_s": build_s, "mesh_repairs": repairs}
 
 
-def perturbed_starts(true_pose: np.ndarray, centre: np.ndarray, count: int, seed: int,
-                     translation_m: float = 5e-3, rotation_deg: float = 5.0) -> list[np.ndarray]:
-    """Poses differing from ``true_pose`` by exactly 5 mm and 5 deg (random directions, about ``centre``)."""
-    rng = np.random.default_rng(seed)
-    starts = []
-    for _ in range(count):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        direction = rng.normal(size=3)
-        direction /= np.linalg.norm(direction)
-        delta = np.eye(4)
-        delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotation_deg) * axis).as_matrix()
-        delta[:3, 3] = centre - delta[:3, :3] @ centre + translation_m * direction
-        starts.append(delta @ true_pose)
-    return starts
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "segmentation_dm.json"))
@@ -124,7 +107,7 @@ def main(argv=None) -> int:
         return 0
     sys.path.insert(0, str(REPO / "workflow"))
     from kneeflow.meshio import load_mesh
-    from kneeflow.segment.register import icp, pose_error
+    from kneeflow.segment.register import icp, perturbed_poses, pose_error
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="kneeflow-dm-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -175,7 +158,7 @@ def main(argv=None) -> int:
         true_pose = np.asarray(truth[name])
         centre = (true_pose[:3, :3] @ cad.center_mass) + true_pose[:3, 3]
         errors = []
-        for start in perturbed_starts(true_pose, centre, args.starts, args.seed):
+        for start in perturbed_poses(true_pose, centre, args.starts, args.seed):
             result = icp(cad, target, start, seed=args.seed)
             err = pose_error(result.pose, true_pose, cad)
             errors.append({"translation_mm": err["translation_m"] * 1e3, "rotation_deg": err["rotation_deg"],

@@ -271,15 +271,16 @@ def _manifold(mesh: trimesh.Trimesh):
 
 
 def weld_float32(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """The mesh as an STL file stores and a reader rebuilds it: float32 vertices, coincident
-    ones welded, faces that collapse to a line or point dropped (process=False)."""
-    v32 = np.asarray(mesh.vertices, dtype=np.float32)
-    unique, inverse = np.unique(v32, axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[np.asarray(mesh.faces)]
+    """The mesh as an STL file stores it and a reader rebuilds it: float32 vertices welded by
+    trimesh's own rule (``merge_vertices``), faces that collapse to a line or point dropped."""
+    out = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float32).astype(float),
+                          np.asarray(mesh.faces), process=False)
+    out.merge_vertices()
+    faces = out.faces
     keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    faces = faces[keep]
-    used, remap = np.unique(faces, return_inverse=True)
-    return trimesh.Trimesh(unique[used].astype(float), remap.reshape(-1, 3), process=False)
+    out.update_faces(keep)
+    out.remove_unreferenced_vertices()
+    return trimesh.Trimesh(np.asarray(out.vertices), np.asarray(out.faces), process=False)
 
 
 def finalize_mesh(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:

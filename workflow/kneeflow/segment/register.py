@@ -353,3 +353,24 @@ def pose_error(estimated: np.ndarray, true: np.ndarray, cad: trimesh.Trimesh) ->
     rel = est[:3, :3] @ tru[:3, :3].T
     angle = float(Rotation.from_matrix(rel).magnitude())
     return {"translation_m": translation, "rotation_rad": angle, "rotation_deg": float(np.degrees(angle))}
+
+
+def perturbed_poses(true_pose: np.ndarray, centre: np.ndarray, count: int, seed: int,
+                    translation_m: float = 5e-3, rotation_deg: float = 5.0) -> list[np.ndarray]:
+    """Poses off ``true_pose`` by exactly ``translation_m`` and ``rotation_deg`` (about ``centre``).
+
+    Directions of the offset and of the rotation axis are random (seeded): the starts of
+    the registration-accuracy checks (5 mm and 5 deg in the acceptance tests).
+    """
+    rng = np.random.default_rng(seed)
+    starts = []
+    for _ in range(count):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_rotvec(np.deg2rad(rotation_deg) * axis).as_matrix()
+        delta[:3, 3] = centre - delta[:3, :3] @ centre + translation_m * direction
+        starts.append(delta @ np.asarray(true_pose, dtype=float))
+    return starts

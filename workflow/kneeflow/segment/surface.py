@@ -212,12 +212,13 @@ def _manifold_simplify(mesh: trimesh.Trimesh, face_count: int,
     best = mesh
     for tolerance in tolerances_m:
         simplified = solid.simplify(tolerance).to_mesh()
-        best = trimesh.Trimesh(np.asarray(simplified.vert_properties[:, :3], float),
-                               np.asarray(simplified.tri_verts), process=True)
+        candidate = trimesh.Trimesh(np.asarray(simplified.vert_properties[:, :3], float),
+                                    np.asarray(simplified.tri_verts), process=False)
+        if not (candidate.is_watertight and candidate.is_winding_consistent):
+            break
+        best = candidate
         if len(best.faces) <= face_count:
             break
-    if not best.is_watertight:
-        return mesh
     if best.volume < 0:
         best.invert()
     return best
