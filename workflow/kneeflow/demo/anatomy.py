@@ -19,7 +19,7 @@ import numpy as np
 import trimesh
 
 __all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native",
-           "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "leg_envelope", "ellipsoid", "capsule_between",
+           "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "epicondyle_centres", "leg_envelope", "ellipsoid", "capsule_between",
            "union", "difference", "intersection", "convex_hull", "hull_of_points", "box", "rotation_xyz_deg",
            "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold", "weld_float32"]
 
@@ -41,7 +41,7 @@ class DemoKneeParameters:
     # --- femur ---------------------------------------------------------------------------
     condyle_radius_medial_m: float = field(default=22.5 * _MM, metadata=_SIZE)   # sagittal radius
     condyle_radius_lateral_m: float = field(default=21.5 * _MM, metadata=_SIZE)
-    condyle_half_width_m: float = field(default=15.0 * _MM, metadata=_SIZE)      # ML semi-axis
+    condyle_half_width_m: float = field(default=14.5 * _MM, metadata=_SIZE)      # ML semi-axis
     condyle_spacing_m: float = field(default=48.0 * _MM, metadata=_SIZE)         # centre to centre, ML
     condyle_centre_y_m: float = field(default=-14.0 * _MM, metadata=_PLACE)      # posterior of shaft axis
     trochlea_half_width_m: float = field(default=26.0 * _MM, metadata=_SIZE)
@@ -58,7 +58,7 @@ class DemoKneeParameters:
     femoral_shaft_radius_m: float = field(default=14.0 * _MM, metadata=_SIZE)
     femoral_shaft_top_m: float = field(default=220.0 * _MM, metadata=_PLACE)
     femoral_valgus_deg: float = 5.0          # anatomical shaft axis, proximal end lateral
-    epicondyle_radius_m: float = field(default=7.0 * _MM, metadata=_SIZE)
+    epicondyle_radius_m: float = field(default=6.0 * _MM, metadata=_SIZE)   # protrudes 0.4 r
     # --- tibia ---------------------------------------------------------------------------
     native_plateau_z_m: float = field(default=-4.0 * _MM, metadata=_PLACE)      # joint space below z=0
     plateau_half_width_m: float = field(default=39.0 * _MM, metadata=_SIZE)
@@ -354,16 +354,23 @@ def condyle_hulls(p: DemoKneeParameters) -> dict[str, trimesh.Trimesh]:
     return out
 
 
+def epicondyle_centres(p: DemoKneeParameters) -> dict[str, np.ndarray]:
+    """Centres of the epicondyle bumps ('medial' at -x, 'lateral' at +x), world frame."""
+    out = {}
+    for name, (centre, semi, _) in femoral_condyles(p).items():
+        sign = np.sign(centre[0])
+        out[name] = np.array([sign * (abs(centre[0]) + semi[0] - 0.6 * p.epicondyle_radius_m),
+                              p.condyle_centre_y_m + 0.4 * semi[1], 1.1 * semi[1]])
+    return out
+
+
 def femur_native(p: DemoKneeParameters) -> trimesh.Trimesh:
     """Native distal femur and shaft: condyles, trochlea with groove, metaphysis, shaft."""
     sub, mm = p.subdivisions, _MM
     parts = list(condyle_hulls(p).values())
-    for sign, radius in ((-1.0, p.condyle_radius_medial_m), (1.0, p.condyle_radius_lateral_m)):
-        hw = p.condyle_half_width_m
-        parts.append(ellipsoid((sign * (p.condyle_spacing_m / 2.0 + hw - 0.45 * p.epicondyle_radius_m),
-                                p.condyle_centre_y_m + 0.4 * radius, 1.1 * radius),
-                               (p.epicondyle_radius_m, 1.4 * p.epicondyle_radius_m, 1.6 * p.epicondyle_radius_m),
-                               subdivisions=sub))
+    r = p.epicondyle_radius_m
+    for centre in epicondyle_centres(p).values():
+        parts.append(ellipsoid(centre, (r, 1.4 * r, 1.6 * r), subdivisions=sub))
     trochlea = ellipsoid((1.0 * mm, p.trochlea_centre_y_m, p.trochlea_centre_z_m),
                          (p.trochlea_half_width_m, p.trochlea_half_depth_m, p.trochlea_half_height_m),
                          subdivisions=sub + 1)

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, finalize_mesh, femoral_condyles, femur_native, fibula_shape,
+from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, epicondyle_centres, finalize_mesh, femoral_condyles, femur_native, fibula_shape,
                       leg_envelope, min_gap, patella_native, perturb_parameters, rigid, rotation_xyz_deg,
                       tibia_native)
 from .implants import resect_femur, resect_tibia, resurface_patella, tibial_insert
@@ -192,14 +192,13 @@ def _slide_to_gap(mesh: trimesh.Trimesh, direction: np.ndarray, other: trimesh.T
 def _landmarks(p, condyles, femoral, tibial) -> dict:
     """Reference landmarks (world, m): condyle centres, epicondyles, knee centre, cut frames."""
     med, lat = condyles["medial"][0], condyles["lateral"][0]
-    epi = p.condyle_spacing_m / 2.0 + p.condyle_half_width_m - 0.45 * p.epicondyle_radius_m \
-        + p.epicondyle_radius_m
-    epi_y, epi_z = p.condyle_centre_y_m + 0.4 * p.condyle_radius_lateral_m, 1.1 * p.condyle_radius_lateral_m
+    epi = epicondyle_centres(p)
+    r = p.epicondyle_radius_m
     return {
         "medial_condyle_centre": med.tolist(), "lateral_condyle_centre": lat.tolist(),
-        "posterior_condylar_axis": (lat - med).tolist(),
-        "medial_epicondyle": [-epi, epi_y, 1.1 * p.condyle_radius_medial_m],
-        "lateral_epicondyle": [epi, epi_y, epi_z],
+        "posterior_condylar_axis": ((lat - med) / np.linalg.norm(lat - med)).tolist(),
+        "medial_epicondyle": (epi["medial"] - [r, 0.0, 0.0]).tolist(),     # most prominent points
+        "lateral_epicondyle": (epi["lateral"] + [r, 0.0, 0.0]).tolist(),
         "knee_centre": (0.5 * (med + lat) * [1, 1, 0]).tolist(),
         "femoral_component_origin": femoral.pose[:3, 3].tolist(),
         "tibial_cut_centre": tibial.pose[:3, 3].tolist(),

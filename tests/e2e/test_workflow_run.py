@@ -1,0 +1,80 @@
+"""End to end: `snakemake --cores 2` on the default config (demo subject) in a fresh folder.
+
+Checks the issue's acceptance on the demo: surfaces within 0.2 mm mean / 0.6 mm p95 of the
+truth, implants within 0.5 mm / 0.5 deg (automatic and from 5 mm / 5 deg perturbed starts);
+that a second run has nothing to do, and that editing one segmentation value reruns the
+segmentation only.
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SNAKEMAKE = Path(sys.executable).parent / "snakemake"
+
+
+@pytest.fixture(scope="module")
+def workdir(repo, tmp_path_factory):
+    work = tmp_path_factory.mktemp("workflow")
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(work), "--cores", "2"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return work
+
+
+def test_outputs_exist(workdir):
+    for name in ("femur", "tibia", "patella", "fibula", "femoral_component", "tibial_tray", "tibial_insert"):
+        assert (workdir / "results" / "demo" / "meshes" / f"{name}.stl").is_file(), name
+    for name in ("labels.nii.gz", "labels.tsv", "landmarks.json", "implant_poses.json", "qc.json"):
+        assert (workdir / "results" / "demo" / "segmentation" / name).is_file(), name
+    assert (workdir / "logs" / "demo" / "segment.log").is_file()
+    assert (workdir / "benchmarks" / "results" / "demo" / "segment.tsv").is_file()
+
+
+def test_demo_surfaces_within_limits(workdir):
+    qc = json.loads((workdir / "results" / "demo" / "segmentation" / "qc.json").read_text())
+    for name in ("femur", "tibia", "patella"):
+        structure = qc["structures"][name]
+        assert structure["watertight"]
+        distance = structure["surface_distance_to_reference"]
+        assert distance["mean_mm"] <= 0.2, (name, distance)
+        assert distance["p95_mm"] <= 0.6, (name, distance)
+
+
+def test_demo_implants_within_limits(workdir):
+    from kneeflow.meshio import load_mesh
+    from kneeflow.segment.register import icp, perturbed_poses, pose_error
+
+    qc = json.loads((workdir / "results" / "demo" / "segmentation" / "qc.json").read_text())
+    for name, error in qc["pose_error_to_reference"].items():
+        assert error["translation_mm"] <= 0.5 and error["rotation_deg"] <= 0.5, (name, error)
+    truth = json.loads((workdir / "resources" / "demo" / "truth" / "poses.json").read_text())
+    truth = truth.get("poses", truth)
+    for name in ("femoral_component", "tibial_tray"):
+        cad = load_mesh(workdir / "resources" / "demo" / "cad" / f"{name}.stl")
+        target = load_mesh(workdir / "results" / "demo" / "segmentation" / f"segmented_{name}.stl")
+        true_pose = np.asarray(truth[name])
+        centre = true_pose[:3, :3] @ cad.center_mass + true_pose[:3, 3]
+        for start in perturbed_poses(true_pose, centre, 2, seed=3):
+            error = pose_error(icp(cad, target, start).pose, true_pose, cad)
+            assert error["translation_m"] <= 0.5e-3 and error["rotation_deg"] <= 0.5, (name, error)
+
+
+def test_second_run_has_nothing_to_do(repo, workdir):
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0
+    assert "Nothing to be done" in run.stdout + run.stderr
+
+
+def test_editing_a_segment_value_reruns_segment_only(repo, workdir, tmp_path):
+    override = tmp_path / "override.yaml"
+    override.write_text("segment:\n  taubin_iterations: 12\n")
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
+                          "--configfile", str(override)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = run.stdout + run.stderr
+    assert "segment" in out and "demo_subject" not in out.split("Job stats")[-1]
