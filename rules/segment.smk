@@ -8,6 +8,8 @@ rule segment:
         meshes=expand("results/{{subject}}/meshes/{bone}.stl", bone=BONES),
         labels="results/{subject}/segmentation/labels.nii.gz",
         landmarks="results/{subject}/segmentation/landmarks.json",
+        overview=report("results/{subject}/segmentation/overview.png", category="Segmentation",
+                         caption="../workflow/report/segmentation_overview.rst"),
         qc=report("results/{subject}/segmentation/qc.json", category="Segmentation",
                   caption="../workflow/report/segmentation_qc.rst"),
     params:

@@ -83,7 +83,7 @@ class DemoKneeParameters:
     # --- leg envelope (CT only) ----------------------------------------------------------
     leg_half_width_m: float = field(default=65.0 * _MM, metadata=_SIZE)
     leg_half_depth_m: float = field(default=61.0 * _MM, metadata=_SIZE)
-    leg_centre_x_m: float = 3.0 * _MM
+    leg_centre_x_m: float = 6.0 * _MM
     leg_centre_y_m: float = -5.0 * _MM
     fat_thickness_m: float = 5.0 * _MM
     leg_half_length_m: float = 200.0 * _MM
@@ -467,7 +467,7 @@ def fibula_shape(p: DemoKneeParameters) -> tuple[trimesh.Trimesh, np.ndarray]:
     neck = centre + np.array([0.0, 0.0, -1.6 * r])
     shaft = capsule_between(neck, bottom, p.fibular_shaft_radius_m, sections=p.sections // 2)
     neck_part = capsule_between(centre, neck, 0.62 * r, sections=p.sections // 2)
-    direction = np.array([1.0, -0.55, 0.0])
+    direction = np.array([0.8, -1.0, 0.0])
     return union([head, neck_part, shaft], what="fibula"), direction / np.linalg.norm(direction)
 
 

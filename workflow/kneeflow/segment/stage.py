@@ -20,6 +20,7 @@ from ..meshio import load_mesh, repair_closed_mesh, save_mesh
 from ..provenance import provenance, staged_directory, write_json
 from .labels import (BONES, LABEL_VALUES, AutoSegmentationSettings, LabelMap, auto_segment,
                      load_label_map)
+from .figures import segmentation_overview
 from .qc import inside_volume_filter, mesh_summary, symmetric_surface_distance
 from .surface import MeshingSettings, nearest_label_partition, structure_surface
 
@@ -271,6 +272,10 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
                     "placement": result.registration, "provenance": prov})
         write_json(tmp / "segmentation" / "landmarks.json", {**result.landmarks, "provenance": prov})
         write_json(tmp / "segmentation" / "qc.json", {**qc, "provenance": prov})
+        centre = (np.asarray(result.landmarks["knee_centre_m"]["point"]) if result.landmarks.get("computed")
+                  else volume.index_to_world((np.array(volume.shape) - 1)[None] / 2.0)[0])
+        segmentation_overview(volume, result.label_map.labels, result.label_map.names, centre,
+                              tmp / "segmentation" / "overview.png")
     return qc
 
 
