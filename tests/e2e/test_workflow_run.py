@@ -78,3 +78,20 @@ def test_editing_a_segment_value_reruns_segment_only(repo, workdir, tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     out = run.stdout + run.stderr
     assert "segment" in out and "demo_subject" not in out.split("Job stats")[-1]
+
+
+def test_user_label_map_round_trip(workdir, tmp_path):
+    """The stage's own label map, given back as a user label map (as from 3D Slicer), gives the same surfaces."""
+    kneeflow = Path(sys.executable).parent / "kneeflow"
+    seg = workdir / "results" / "demo" / "segmentation"
+    demo = workdir / "resources" / "demo"
+    run = subprocess.run([str(kneeflow), "-q", "segment", str(demo / "ct.nii.gz"), "--out", str(tmp_path / "out"),
+                          "--labels", str(seg / "labels.nii.gz"), "--label-table", str(seg / "labels.tsv"),
+                          "--cad", f"femoral_component={demo / 'cad' / 'femoral_component.stl'}",
+                          "--cad", f"tibial_tray={demo / 'cad' / 'tibial_tray.stl'}",
+                          "--reference", str(demo / "truth")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    qc = json.loads((tmp_path / "out" / "segmentation" / "qc.json").read_text())
+    for name in ("femur", "tibia", "patella"):
+        distance = qc["structures"][name]["surface_distance_to_reference"]
+        assert distance["mean_mm"] <= 0.2 and distance["p95_mm"] <= 0.6, (name, distance)

@@ -57,7 +57,13 @@ def _intersection_volume(a, b) -> float:
 # ----------------------------------------------------------------------------------------------
 # geometry
 
-def test_meshes_closed_single_and_positive(knee):
+@pytest.fixture(params=["knee", "knee_other"])
+def any_knee(request):
+    return request.getfixturevalue(request.param)
+
+
+def test_meshes_closed_single_and_positive(any_knee):
+    knee = any_knee
     for name, mesh in _all_meshes(knee).items():
         assert mesh.is_watertight, name
         assert mesh.is_winding_consistent, name
@@ -68,16 +74,19 @@ def test_meshes_closed_single_and_positive(knee):
         assert reread.is_watertight, name
     for mesh, material in knee.envelope:
         assert mesh.is_watertight and mesh.volume > 0, material
+    assert knee.info["femoral_component_slivers_dropped"] == 0
 
 
-def test_bones_do_not_overlap(knee):
+def test_bones_do_not_overlap(any_knee):
+    knee = any_knee
     names = list(BONES)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
             assert _intersection_volume(knee.bones[a], knee.bones[b]) < 1e-9, (a, b)  # < 1 mm^3
 
 
-def test_stated_gaps(knee):
+def test_stated_gaps(any_knee):
+    knee = any_knee
     b, c = knee.bones, knee.placed_components()
     p = knee.params
     assert min_gap(b["femur"], b["tibia"]) > 10 * MM            # through the implant
@@ -99,7 +108,8 @@ def test_stated_gaps(knee):
     assert _intersection_volume(c["tibial_insert"], c["tibial_tray"]) < 1e-9
 
 
-def test_bones_inside_leg_envelope(knee):
+def test_bones_inside_leg_envelope(any_knee):
+    knee = any_knee
     p = knee.params
     inner_x = p.leg_half_width_m - p.fat_thickness_m
     inner_y = p.leg_half_depth_m - p.fat_thickness_m
@@ -141,6 +151,15 @@ def test_cad_frames_and_component_shapes(knee):
     probe = trimesh.creation.box(extents=[6 * MM, 15 * MM, 30 * MM])
     probe.apply_translation([0.0, fc[0][1] + 7.5 * MM, 5 * MM])
     assert _intersection_volume(comp, probe) < 1e-9
+    # the resected femur lies on the kept side of the five cuts (below the cut height)
+    inv = np.linalg.inv(knee.poses["femoral_component"])
+    femur_cad = knee.bones["femur"].vertices @ inv[:3, :3].T + inv[:3, 3]
+    low = femur_cad[femur_cad[:, 2] < p.femoral_cut_height_m - 1 * MM]
+    planes = knee.info["femoral_cut_planes_cad"]
+    assert set(planes) == {"distal", "anterior", "posterior", "anterior_chamfer", "posterior_chamfer"}
+    for name, plane in planes.items():
+        assert np.max(low @ plane["normal"]) < plane["offset_m"] + 2e-6, name
+        assert np.max(low @ plane["normal"]) > plane["offset_m"] - 0.5 * MM, name   # the cut is bone
     tray = knee.cad["tibial_tray"].bounds
     assert tray[0][2] == pytest.approx(-p.stem_length_m, abs=0.5 * MM)   # stem into the tibia
     assert tray[1][2] == pytest.approx(p.tray_thickness_m, abs=0.05 * MM)
@@ -192,6 +211,23 @@ def test_determinism(knee, knee_again, knee_other):
         np.allclose(knee.bones["femur"].vertices, knee_other.bones["femur"].vertices)
     assert knee.params != knee_other.params
     assert knee.nominal_params == knee_other.nominal_params == DemoKneeParameters()
+
+
+def test_parameters_round_trip_and_validation(knee):
+    values = knee.params.to_dict()
+    assert DemoKneeParameters.from_dict(json.loads(json.dumps(values))) == knee.params
+    with pytest.raises(InputError, match="unknown"):
+        DemoKneeParameters.from_dict({**values, "condyle_radius": 0.02})
+    with pytest.raises(InputError, match="millimetres"):
+        DemoKneeParameters(condyle_radius_medial_m=22.0)
+    with pytest.raises(InputError, match="finite"):
+        DemoKneeParameters(tibial_slope_deg=float("nan"))
+
+
+def test_ct_paint_order(knee):
+    materials = [m for _, m in knee.ct_structures()]
+    assert materials == ["fat", "soft_tissue", "bone", "bone", "bone", "bone",
+                         "polyethylene", "polyethylene", "metal", "metal"]
 
 
 def test_bad_arguments():

@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-__all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native",
-           "patella_native", "fibula_shape", "femoral_condyles", "condyle_hulls", "epicondyle_centres", "leg_envelope", "ellipsoid", "capsule_between",
-           "union", "difference", "intersection", "convex_hull", "hull_of_points", "box", "rotation_xyz_deg",
-           "min_gap", "rigid", "finalize_mesh", "mesh_from_manifold", "weld_float32"]
+__all__ = ["DemoKneeParameters", "perturb_parameters", "femur_native", "tibia_native", "patella_native",
+           "fibula_shape", "femoral_condyles", "condyle_hulls", "epicondyle_centres", "leg_envelope",
+           "ellipsoid", "capsule_between", "elliptic_cylinder", "box", "convex_hull", "hull_of_points",
+           "union", "difference", "intersection", "rotation_xyz_deg", "rigid", "min_gap", "to_manifold",
+           "finalize_mesh", "mesh_from_manifold", "weld_float32"]
 
 _SIZE = {"vary": "size"}      # scaled by the subject's size and an individual factor
 _PLACE = {"vary": "place"}    # a position: scaled by the subject's size only
@@ -82,7 +83,7 @@ class DemoKneeParameters:
     fibula_tibia_gap_m: float = 1.0 * _MM
     # --- leg envelope (CT only) ----------------------------------------------------------
     leg_half_width_m: float = field(default=65.0 * _MM, metadata=_SIZE)
-    leg_half_depth_m: float = field(default=61.0 * _MM, metadata=_SIZE)
+    leg_half_depth_m: float = field(default=60.0 * _MM, metadata=_SIZE)
     leg_centre_x_m: float = 6.0 * _MM
     leg_centre_y_m: float = -5.0 * _MM
     fat_thickness_m: float = 5.0 * _MM
@@ -128,13 +129,36 @@ class DemoKneeParameters:
     subdivisions: int = 4                     # icosphere subdivisions of the ellipsoids
     sections: int = 96                        # around capsules and cylinders
 
+    def __post_init__(self):
+        from ..errors import InputError
+
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(value):
+                raise InputError(None, f"DemoKneeParameters.{f.name}", "a finite number", repr(value))
+            if f.name.endswith("_m") and abs(value) > 1.0:
+                raise InputError(None, f"DemoKneeParameters.{f.name}", "a length in metres (at most 1 m)",
+                                 f"{value!r}, which looks like millimetres")
+        if not 2 <= self.subdivisions <= 6 or self.sections < 16:
+            raise InputError(None, "DemoKneeParameters.subdivisions/sections",
+                             "subdivisions 2..6 and at least 16 sections",
+                             f"{self.subdivisions}, {self.sections}")
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> "DemoKneeParameters":
+        """Parameters from a mapping (e.g. ``truth/parameters.json`` "nominal" or "realised")."""
+        from ..errors import InputError
+
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in names})
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise InputError(None, "DemoKneeParameters", "fields of DemoKneeParameters",
+                             f"unknown field(s) {unknown}")
+        return cls(**values)
 
 
 def perturb_parameters(params: DemoKneeParameters, rng: np.random.Generator) -> DemoKneeParameters:
@@ -263,7 +287,7 @@ def intersection(a: trimesh.Trimesh, b: trimesh.Trimesh, what: str = "intersecti
     return _clean(trimesh.boolean.intersection([a, b], engine="manifold", check_volume=False), what)
 
 
-def _manifold(mesh: trimesh.Trimesh):
+def to_manifold(mesh: trimesh.Trimesh):
     from manifold3d import Manifold, Mesh
 
     return Manifold(mesh=Mesh(vert_properties=np.asarray(mesh.vertices, dtype=np.float32),
@@ -290,7 +314,7 @@ def finalize_mesh(mesh: trimesh.Trimesh, what: str) -> trimesh.Trimesh:
     1 micrometre), then vertices are rounded to float32 and welded as an STL reader would,
     and faces that collapse are dropped. The result must be closed and consistently wound.
     """
-    out = weld_float32(mesh_from_manifold(_manifold(mesh).simplify(1e-6)))
+    out = weld_float32(mesh_from_manifold(to_manifold(mesh).simplify(1e-6)))
     reread = trimesh.Trimesh(out.vertices, out.faces, process=True)
     if not (out.is_watertight and out.is_winding_consistent and reread.is_watertight):
         raise RuntimeError(f"demo geometry: {what} does not stay closed when written to STL")
@@ -303,20 +327,18 @@ def mesh_from_manifold(man) -> trimesh.Trimesh:
                            np.asarray(m.tri_verts, dtype=np.int64), process=False)
 
 
-def min_gap(a, b, search_m: float = 0.05) -> float:
-    """Smallest distance (m) between two closed meshes (or manifolds), 0 if they touch or overlap.
+def min_gap(a: trimesh.Trimesh, b: trimesh.Trimesh, search_m: float = 0.05) -> float:
+    """Smallest distance (m) between two closed meshes, 0 if they touch or overlap.
 
-    Capped at ``search_m``. The search radius grows from 2 mm (manifold3d's cost grows quickly
-    with it), so near neighbours are fast.
+    Capped at ``search_m``. The closest vertex pair (k-d tree) bounds the gap from above, so
+    manifold3d's exact search (whose cost grows quickly with its radius) is run only that far.
     """
-    ma = a if not isinstance(a, trimesh.Trimesh) else _manifold(a)
-    mb = b if not isinstance(b, trimesh.Trimesh) else _manifold(b)
-    search = min(2e-3, search_m)
-    while True:
-        gap = float(ma.min_gap(mb, search))
-        if gap < search or search >= search_m:
-            return min(gap, search_m)
-        search = min(2.0 * search, search_m)
+    from scipy.spatial import cKDTree
+
+    va, vb = np.asarray(a.vertices), np.asarray(b.vertices)
+    bound = float(cKDTree(va).query(vb, k=1)[0].min()) if len(va) and len(vb) else search_m
+    search = min(search_m, bound * (1.0 + 1e-6) + 1e-9)
+    return min(float(to_manifold(a).min_gap(to_manifold(b), search)), search_m)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -394,8 +416,9 @@ def femur_native(p: DemoKneeParameters) -> trimesh.Trimesh:
                       (p.metaphysis_half_width_m, p.metaphysis_half_depth_m, p.metaphysis_half_height_m),
                       subdivisions=sub)
     neck_z = p.metaphysis_centre_z_m + 80.0 * mm
-    shaft_disc = ellipsoid(shaft_point(neck_z), (0.96 * p.femoral_shaft_radius_m, 0.96 * p.femoral_shaft_radius_m, 2.0 * mm),
-                           subdivisions=sub)
+    # slightly thinner than the shaft, so the two surfaces cross instead of touching tangentially
+    r_disc = 0.96 * p.femoral_shaft_radius_m
+    shaft_disc = ellipsoid(shaft_point(neck_z), (r_disc, r_disc, 2.0 * mm), subdivisions=sub)
     parts.append(convex_hull(flare, shaft_disc))
     parts.append(capsule_between(shaft_point(neck_z - 10.0 * mm), shaft_point(top),
                                  p.femoral_shaft_radius_m, sections=p.sections))
@@ -423,8 +446,8 @@ def tibia_native(p: DemoKneeParameters) -> trimesh.Trimesh:
     # metaphysis: the plateau funnelling into the shaft (convex hull with a shaft section)
     shaft_xy = np.array([0.0, p.plateau_centre_y_m - 1.0 * mm])
     neck_z = zc - 90.0 * mm
-    shaft_disc = ellipsoid((*shaft_xy, neck_z), (0.96 * p.tibial_shaft_radius_m, 0.9 * p.tibial_shaft_radius_m, 2.0 * mm),
-                           subdivisions=sub)
+    r_disc = p.tibial_shaft_radius_m
+    shaft_disc = ellipsoid((*shaft_xy, neck_z), (0.96 * r_disc, 0.9 * r_disc, 2.0 * mm), subdivisions=sub)
     proximal = convex_hull(plateau, shaft_disc)
     tw = p.tuberosity_half_width_m
     tuberosity = ellipsoid((4.0 * mm, p.plateau_centre_y_m + 0.74 * p.plateau_half_depth_m, zc - 26.0 * mm),
@@ -447,7 +470,8 @@ def patella_native(p: DemoKneeParameters) -> trimesh.Trimesh:
                      (0.55 * p.patella_half_width_m, 0.7 * p.patella_half_thickness_m,
                       0.65 * p.patella_half_height_m), subdivisions=sub)
     mesh = union([body, apex], what="patella")
-    mesh.apply_transform(rigid(rotation_xyz_deg((0.0, p.patella_tilt_deg, 0.0))))
+    # lateral tilt: the lateral (+x) edge turns posteriorly, a rotation about the long axis (z)
+    mesh.apply_transform(rigid(rotation_xyz_deg((0.0, 0.0, -p.patella_tilt_deg))))
     return mesh
 
 

@@ -8,7 +8,6 @@ temporary sibling directory that is moved into place only when complete.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 import tempfile
@@ -20,9 +19,9 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, epicondyle_centres, finalize_mesh, femoral_condyles, femur_native, fibula_shape,
-                      leg_envelope, min_gap, patella_native, perturb_parameters, rigid, rotation_xyz_deg,
-                      tibia_native)
+from .anatomy import (DemoKneeParameters, condyle_hulls, elliptic_cylinder, epicondyle_centres, femoral_condyles,
+                      femur_native, fibula_shape, finalize_mesh, leg_envelope, min_gap, patella_native,
+                      perturb_parameters, rotation_xyz_deg, tibia_native)
 from .implants import resect_femur, resect_tibia, resurface_patella, tibial_insert
 
 __all__ = ["DemoKnee", "build_demo_knee", "generate_demo_subject", "BONES", "COMPONENTS",
@@ -142,6 +141,7 @@ def build_demo_knee(params: DemoKneeParameters | None = None, seed: int = 0) -> 
                            np.array([c for c, _, _ in condyles.values()]))
     cad["femoral_component"], poses["femoral_component"] = femoral.component_cad, femoral.pose
     info["femoral_component_slivers_dropped"] = femoral.bodies_dropped
+    info["femoral_cut_planes_cad"] = {k: {"normal": n, "offset_m": o} for k, (n, o) in femoral.cut_planes.items()}
     component_world = femoral.component_cad.copy().apply_transform(femoral.pose)
 
     tibial = resect_tibia(tibia_native(p), p, rotation_xyz_deg(angles["tibial_tray"]))
@@ -196,7 +196,7 @@ def _landmarks(p, condyles, femoral, tibial) -> dict:
     r = p.epicondyle_radius_m
     return {
         "medial_condyle_centre": med.tolist(), "lateral_condyle_centre": lat.tolist(),
-        "posterior_condylar_axis": ((lat - med) / np.linalg.norm(lat - med)).tolist(),
+        "condyle_centre_axis": ((lat - med) / np.linalg.norm(lat - med)).tolist(),
         "medial_epicondyle": (epi["medial"] - [r, 0.0, 0.0]).tolist(),     # most prominent points
         "lateral_epicondyle": (epi["lateral"] + [r, 0.0, 0.0]).tolist(),
         "knee_centre": (0.5 * (med + lat) * [1, 1, 0]).tolist(),
@@ -260,6 +260,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
               "psf_sigma_m": psf_sigma_m, "supersample": supersample, "grid_rotation_deg": rot_deg.tolist(),
               "grid_rotation_convention": "intrinsic Euler XYZ (scipy 'XYZ'), voxel axes = matrix columns"}
     prov = provenance(config)
+    gaps = _gaps(knee)
     placed = knee.placed_components()
     cad_paths = {name: f"cad/{name}.stl" for name in COMPONENTS}
 
@@ -284,7 +285,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
             "about": "parameters of the demo knee (m, deg): nominal, and realised after the seeded variation",
             "seed": seed, "side": knee.side, "nominal": knee.nominal_params.to_dict(),
             "realised": knee.params.to_dict(), "pose_angles_deg": knee.pose_angles_deg,
-            "gaps_m": _gaps(knee), "info": knee.info, "provenance": prov})
+            "gaps_m": gaps, "info": knee.info, "provenance": prov})
         write_json(tmp / "truth" / "landmarks.json", {
             "about": "reference landmarks of the native anatomy, world frame (m)", **knee.landmarks,
             "provenance": prov})
@@ -318,7 +319,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
                "affine_m": affine, "dtype": "int16", "hu_range": [int(data.min()), int(data.max())]},
         "files": sorted(str(p.relative_to(out_dir)) for p in out_dir.rglob("*") if p.is_file()
                         and not p.name.startswith(".")),
-        "gaps_m": _gaps(knee), "timings_s": timings,
+        "gaps_m": gaps, "timings_s": timings,
     })
 
 
@@ -336,7 +337,12 @@ def _gaps(knee: DemoKnee) -> dict:
 
 
 def _move_into_place(tmp: Path, out_dir: Path) -> None:
-    """Move the staged outputs into ``out_dir``: whole if new, else entry by entry, subject.json last."""
+    """Move the staged outputs into ``out_dir``: whole if new, else entry by entry, subject.json last.
+
+    ``cad/`` and ``truth/`` replace their previous versions whole; other entries of an existing
+    ``out_dir`` (e.g. ``trials/``) are left alone.
+    """
+    os.chmod(tmp, 0o755)   # mkdtemp creates 0700
     if not out_dir.exists():
         os.replace(tmp, out_dir)
         return
@@ -345,12 +351,9 @@ def _move_into_place(tmp: Path, out_dir: Path) -> None:
         marker.unlink()      # from here until the end the folder does not look complete
     trash = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
     try:
-        for entry in sorted(tmp.iterdir(), key=lambda e: e.name == "subject.json"):
+        for entry in sorted(tmp.iterdir(), key=lambda e: (e.name == "subject.json", e.name)):
             target = out_dir / entry.name
-            if target.is_dir() and entry.is_dir():
-                # keep files of the old folder that this run does not write (none expected)
-                os.replace(target, trash / entry.name)
-            elif target.exists() and target.is_dir():
+            if target.is_dir() or (target.exists() and entry.is_dir()):
                 os.replace(target, trash / entry.name)
             os.replace(entry, target)
     finally:

@@ -30,9 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from .anatomy import (DemoKneeParameters, box, capsule_between, convex_hull, difference, ellipsoid,
-                      hull_of_points,
-                      intersection, min_gap, rigid, rotation_xyz_deg, union)
+from .anatomy import (DemoKneeParameters, box, capsule_between, difference, ellipsoid, hull_of_points,
+                      intersection, min_gap, rigid, to_manifold, union)
 
 __all__ = ["FemoralResult", "TibialResult", "PatellarResult", "resect_femur", "resect_tibia",
            "tibial_insert", "resurface_patella", "femoral_cut_planes"]
@@ -124,16 +123,15 @@ def femoral_cut_planes(native: trimesh.Trimesh, rotation: np.ndarray, p: DemoKne
     pose = rigid(rotation, rotation @ origin)
     planes = {k: (n, offsets[k] - float(n @ origin)) for k, n in normals.items()}
     shift = origin[1:]
-    top = p.femoral_cut_height_m
-    z_top = top + 5.0 * _MM
+    z_top = p.femoral_cut_height_m + 5.0 * _MM   # overlaps the box above (see _cut_solid)
 
-    def at_top(point_lo, key):   # continue the posterior / anterior cut line up to z_top
+    def at_top(key):   # continue the posterior / anterior cut line up to z_top
         n = normals[key][1:]
         y = (planes[key][1] - n[1] * z_top) / n[0]
         return np.array([y, z_top])
 
     poly = np.array([b - shift, c - shift, d - shift, e - shift])
-    polygon = np.vstack([at_top(poly[0], "posterior"), poly, at_top(poly[3], "anterior")])
+    polygon = np.vstack([at_top("posterior"), poly, at_top("anterior")])
     return pose, planes, polygon
 
 
@@ -190,13 +188,6 @@ def _manifold_to_trimesh(man) -> trimesh.Trimesh:
     return out
 
 
-def _manifold(mesh: trimesh.Trimesh):
-    from manifold3d import Manifold, Mesh
-
-    return Manifold(mesh=Mesh(vert_properties=np.asarray(mesh.vertices, dtype=np.float32),
-                              tri_verts=np.asarray(mesh.faces, dtype=np.uint32)))
-
-
 def resect_tibia(native: trimesh.Trimesh, p: DemoKneeParameters, rotation: np.ndarray) -> TibialResult:
     """Tibial cut (below the native plateau, posterior slope in ``rotation``) and the tray."""
     from manifold3d import CrossSection, JoinType
@@ -205,7 +196,7 @@ def resect_tibia(native: trimesh.Trimesh, p: DemoKneeParameters, rotation: np.nd
     centre = np.array([0.0, p.plateau_centre_y_m, p.native_plateau_z_m - p.tibial_resection_m])
     pose = rigid(rotation, centre)
     native_cad = _transform(native, np.linalg.inv(pose))
-    section = _manifold(native_cad).slice(0.0)
+    section = to_manifold(native_cad).slice(0.0)
     polys = section.to_polygons()
     if not polys:
         raise RuntimeError("demo geometry: the tibial cut misses the tibia")
@@ -214,7 +205,7 @@ def resect_tibia(native: trimesh.Trimesh, p: DemoKneeParameters, rotation: np.nd
     cx, cy = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     pose = rigid(rotation, centre + rotation @ np.array([cx, cy, 0.0]))
     native_cad = _transform(native, np.linalg.inv(pose))
-    section = _manifold(native_cad).slice(0.0)
+    section = to_manifold(native_cad).slice(0.0)
     outline = section.offset(-p.tray_inset_m, JoinType.Round, 2.0, 96)
     (x0, y0, x1, y1) = outline.bounds()
     notch = CrossSection.circle(p.pcl_notch_radius_m, 64).translate((0.5 * (x0 + x1), y0))
@@ -276,8 +267,8 @@ def tibial_insert(p: DemoKneeParameters, tibial: TibialResult, component_world: 
         dish = ellipsoid(np.asarray(centre) + (extra - 0.25 * _MM) * np.array([0.0, 0.0, 1.0]),
                          np.asarray(semi) + gap + extra,
                          rot, subdivisions=p.subdivisions + 1)
-        pts = (np.asarray(hull.vertices)[:, None, :] + (gap / ball_inradius) * ball[None, :, :]).reshape(-1, 3)
-        dilated = _hull_points(pts)
+        offsets = (gap / ball_inradius) * ball
+        dilated = _hull_points((np.asarray(hull.vertices)[:, None, :] + offsets[None, :, :]).reshape(-1, 3))
         cutters += [_transform(dish, inv), _transform(dilated, inv)]
     insert = difference(blank, *cutters, what="insert dishes")
     insert, _ = _largest_body(insert)
@@ -326,13 +317,11 @@ def resurface_patella(native_centred: trimesh.Trimesh, p: DemoKneeParameters, ro
         pegs.append(capsule_between((x, -1.0 * _MM, z), (x, p.button_peg_length_m - rp, z), rp, sections=48))
     button = union([dome, *pegs], what="patellar button")
     patella_cad = difference(kept, *pegs, what="patellar peg holes")
-    comp_man = _manifold(component_world)
-    button_man = _manifold(button)
     centre = np.array(centre_guess, dtype=float)
     g = np.inf
     for _ in range(max_iterations):
         pose = rigid(translation=centre) @ pose_local
-        g = min_gap(button_man.transform(pose[:3, :]), comp_man, search_m=0.05)
+        g = min_gap(_transform(button, pose), component_world, search_m=0.05)
         if g >= 0.05 - 1e-9:
             raise RuntimeError("demo geometry: the patella start position is too far from the femur")
         if abs(g - p.patellofemoral_gap_m) <= tolerance_m:
