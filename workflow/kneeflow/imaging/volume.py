@@ -47,6 +47,31 @@ class Volume:
         return xyz_m @ inv[:3, :3].T + inv[:3, 3]
 
 
+def downsample_mean(volume: Volume, factor: int) -> Volume:
+    """Block-mean downsampling by an integer ``factor`` (edges padded by replication), affine kept exact."""
+    if factor <= 1:
+        return Volume(np.asarray(volume.data, dtype=np.float32), volume.affine_m.copy())
+    data = np.asarray(volume.data, dtype=np.float32)
+    pad = [(0, (-n) % factor) for n in data.shape]
+    data = np.pad(data, pad, mode="edge")
+    n = [s // factor for s in data.shape]
+    low = data.reshape(n[0], factor, n[1], factor, n[2], factor).mean(axis=(1, 3, 5), dtype=np.float32)
+    affine = volume.affine_m.copy()
+    affine[:3, :3] = volume.affine_m[:3, :3] * factor
+    affine[:3, 3] = volume.affine_m[:3, :3] @ np.full(3, (factor - 1) / 2.0) + volume.affine_m[:3, 3]
+    return Volume(low, affine)
+
+
+def upsample_nearest(labels_low: np.ndarray, factor: int, shape) -> np.ndarray:
+    """Nearest-neighbour upsampling of a low-resolution array back to ``shape``."""
+    if factor <= 1:
+        return labels_low
+    up = labels_low
+    for axis in range(3):
+        up = np.repeat(up, factor, axis=axis)
+    return up[: shape[0], : shape[1], : shape[2]]
+
+
 def load_volume(path: str | os.PathLike, expected_units: str | None = None,
                 field: str = "image") -> Volume:
     """Read a 3-D NIfTI volume, checking it exists, parses, is 3-D, finite and has a valid affine.

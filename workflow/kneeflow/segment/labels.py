@@ -30,7 +30,8 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import InputError
-from ..imaging.volume import Volume, load_volume
+from ..imaging.volume import Volume, downsample_mean, load_volume, upsample_nearest
+from .surface import nearest_label_partition
 
 #: Label values of the segmentation written by this stage (``labels.nii.gz``).
 LABEL_VALUES: dict[str, int] = {
@@ -179,31 +180,6 @@ def _touching(a: np.ndarray, b: np.ndarray, iterations: int) -> int:
     return int(np.count_nonzero(ndimage.binary_dilation(a, iterations=iterations) & b))
 
 
-def downsample_mean(volume: Volume, factor: int) -> Volume:
-    """Block-mean downsampling by an integer ``factor`` (edges padded by replication), affine kept exact."""
-    if factor <= 1:
-        return Volume(np.asarray(volume.data, dtype=np.float32), volume.affine_m.copy())
-    data = np.asarray(volume.data, dtype=np.float32)
-    pad = [(0, (-n) % factor) for n in data.shape]
-    data = np.pad(data, pad, mode="edge")
-    n = [s // factor for s in data.shape]
-    low = data.reshape(n[0], factor, n[1], factor, n[2], factor).mean(axis=(1, 3, 5), dtype=np.float32)
-    affine = volume.affine_m.copy()
-    affine[:3, :3] = volume.affine_m[:3, :3] * factor
-    affine[:3, 3] = volume.affine_m[:3, :3] @ np.full(3, (factor - 1) / 2.0) + volume.affine_m[:3, 3]
-    return Volume(low, affine)
-
-
-def upsample_nearest(labels_low: np.ndarray, factor: int, shape) -> np.ndarray:
-    """Nearest-neighbour upsampling of a low-resolution array back to ``shape``."""
-    if factor <= 1:
-        return labels_low
-    up = labels_low
-    for axis in range(3):
-        up = np.repeat(up, factor, axis=axis)
-    return up[: shape[0], : shape[1], : shape[2]]
-
-
 def auto_segment(volume: Volume, settings: AutoSegmentationSettings = AutoSegmentationSettings(),
                  path=None) -> LabelMap:
     """Label femur, tibia, patella, fibula and the metal components of a knee CT (HU).
@@ -236,7 +212,8 @@ def refine_labels(volume: Volume, labels_low: np.ndarray, factor: int,
     if factor <= 1:
         return labels_low.astype(np.uint8)
     low_spacing = volume.spacing_m * factor
-    partition_low = nearest_label_partition_low(labels_low, low_spacing, 2.0 * low_spacing.max())
+    partition_low = nearest_label_partition(labels_low, low_spacing, 2.0 * low_spacing.max(),
+                                            working_spacing_m=float(low_spacing.min()))
     interior_low = np.zeros_like(labels_low)
     for value in np.unique(labels_low):
         if value == 0:
@@ -251,15 +228,6 @@ def refine_labels(volume: Volume, labels_low: np.ndarray, factor: int,
     boundary = (labels == 0) & (partition > 0) & above
     labels[boundary] = partition[boundary]
     return labels
-
-
-def nearest_label_partition_low(labels: np.ndarray, spacing_m, max_distance_m: float) -> np.ndarray:
-    """Every voxel within ``max_distance_m`` of a label gets the nearest label (0 beyond)."""
-    distance, (ii, jj, kk) = ndimage.distance_transform_edt(labels == 0, sampling=spacing_m,
-                                                            return_indices=True)
-    partition = labels[ii, jj, kk]
-    partition[distance > max_distance_m] = 0
-    return partition
 
 
 def _label_working_grid(volume: Volume, settings: AutoSegmentationSettings, path) -> tuple[np.ndarray, list]:

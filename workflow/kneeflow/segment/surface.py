@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from ..imaging.volume import Volume
+from ..imaging.volume import Volume, upsample_nearest
 
 
 @dataclass(frozen=True)
@@ -58,11 +58,7 @@ def nearest_label_partition(labels: np.ndarray, spacing_m: np.ndarray, max_dista
                                                             return_indices=True)
     partition = coarse[ii, jj, kk]
     partition[distance > max_distance_m] = 0
-    if factor > 1:
-        for axis in range(3):
-            partition = np.repeat(partition, factor, axis=axis)
-        partition = partition[: labels.shape[0], : labels.shape[1], : labels.shape[2]]
-    return partition
+    return upsample_nearest(partition, factor, labels.shape)
 
 
 def structure_surface(volume: Volume, labels: np.ndarray, partition: np.ndarray, value: int,
@@ -137,9 +133,7 @@ def _band_distance(mask: np.ndarray, spacing_m: np.ndarray, working_spacing_m: f
     if factor == 1:
         return ndimage.distance_transform_edt(mask, sampling=spacing_m)
     coarse = ndimage.distance_transform_edt(mask[::factor, ::factor, ::factor], sampling=spacing_m * factor)
-    for axis in range(3):
-        coarse = np.repeat(coarse, factor, axis=axis)
-    return coarse[: mask.shape[0], : mask.shape[1], : mask.shape[2]]
+    return upsample_nearest(coarse, factor, mask.shape)
 
 
 def _significant_closed_components(mesh: trimesh.Trimesh, fraction: float) -> trimesh.Trimesh:
