@@ -8,6 +8,8 @@ temporary sibling directory that is moved into place only when complete.
 
 from __future__ import annotations
 
+import logging
+
 import os
 import shutil
 import tempfile
@@ -40,6 +42,8 @@ COMPONENT_PARENTS = {"tibial_insert": "tibial_tray"}
 SUBJECT = {"id": "demo", "side": "right", "mass_kg": 75.0, "height_m": 1.75}
 _MM = 1e-3
 
+
+log = logging.getLogger("kneeflow.demo")
 
 @dataclass
 class DemoKnee:
@@ -243,6 +247,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
     timings = {}
     t_start = time.perf_counter()
 
+    log.info("demo subject: building the knee geometry (seed %d)", seed)
     knee = build_demo_knee(seed=seed)
     timings["geometry_s"] = time.perf_counter() - t_start
 
@@ -250,6 +255,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
     rotation = Rotation.from_euler("XYZ", rot_deg, degrees=True).as_matrix()
     affine, shape = grid_around([knee.ct_region()], spacing_m, margin_m, rotation)
     structures = [(mesh, MATERIALS[material]) for mesh, material in knee.ct_structures()]
+    log.info("demo subject: synthesising the CT, %d x %d x %d voxels of %.2f mm", *shape, spacing_m * 1e3)
     volume = phantom_ct(structures, affine, shape, background_hu=-1000.0, psf_sigma_m=psf_sigma_m,
                         noise_hu=noise_hu, seed=seed, supersample=supersample)
     data = np.clip(np.rint(volume.data), -1024, 32767).astype(np.int16)
@@ -265,6 +271,7 @@ def generate_demo_subject(out_dir, seed: int = 0, spacing_m: float = 0.5e-3, mar
     cad_paths = {name: f"cad/{name}.stl" for name in COMPONENTS}
 
     t = time.perf_counter()
+    log.info("demo subject: writing %s", out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.staging-", dir=out_dir.parent))
     try:

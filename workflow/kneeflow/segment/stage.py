@@ -162,6 +162,7 @@ def segment_knee(volume: Volume, cad: dict[str, trimesh.Trimesh], settings: Segm
     timings["registration"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    log.info("landmarks and joint frames")
     landmarks = None
     missing = [b for b in BONES if b not in meshes]
     if missing:
@@ -242,6 +243,7 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
     for name, mesh in result.placed.items():
         qc["structures"][name] = {**mesh_summary(mesh), "placed_from_cad": True}
     if reference_dir:
+        log.info("surface distances to the reference meshes in %s", reference_dir)
         t0 = time.perf_counter()
         distances = surface_distance_qc(result.meshes, reference_dir, settings, volume)
         for name, values in distances.items():
@@ -256,6 +258,7 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
               **{f"cad_{k}": v for k, v in cad_paths.items()}}
     used_config = {"side": side, **_settings_dict(settings)}
     prov = provenance(used_config, inputs)
+    log.info("writing %s", out_dir)
     with staged_directory(out_dir) as tmp:
         for name, mesh in result.meshes.items():
             folder = "meshes" if name in BONES else "segmentation"
