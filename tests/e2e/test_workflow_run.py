@@ -28,7 +28,7 @@ def workdir(repo, tmp_path_factory):
 def test_outputs_exist(workdir):
     for name in ("femur", "tibia", "patella", "fibula", "femoral_component", "tibial_tray", "tibial_insert"):
         assert (workdir / "results" / "demo" / "meshes" / f"{name}.stl").is_file(), name
-    for name in ("labels.nii.gz", "labels.tsv", "landmarks.json", "implant_poses.json", "qc.json", "overview.png"):
+    for name in ("labels.nii.gz", "labels.tsv", "labels.ctbl", "landmarks.json", "implant_poses.json", "qc.json", "overview.png"):
         assert (workdir / "results" / "demo" / "segmentation" / name).is_file(), name
     assert (workdir / "logs" / "demo" / "segment.log").is_file()
     assert (workdir / "benchmarks" / "results" / "demo" / "segment.tsv").is_file()

@@ -269,6 +269,7 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
                     tmp / "segmentation" / "labels.nii.gz")
         (tmp / "segmentation" / "labels.tsv").write_text(
             "value\tname\n" + "".join(f"{v}\t{n}\n" for v, n in sorted(result.label_map.names.items())))
+        (tmp / "segmentation" / "labels.ctbl").write_text(slicer_colour_table(result.label_map.names))
         write_json(tmp / "segmentation" / "implant_poses.json",
                    {"about": "4x4 poses mapping each implant CAD mesh (m) to the image's world frame (m)",
                     "poses": {k: v for k, v in result.poses.items()},
@@ -283,8 +284,20 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
 
 
 def _settings_dict(settings: SegmentSettings) -> dict:
-    out = asdict(settings)
-    return out
+    return asdict(settings)
+
+
+def slicer_colour_table(names: dict[int, str]) -> str:
+    """The label names as a 3D Slicer colour table (``value name R G B A``), colours as in the figure."""
+    from matplotlib.colors import to_rgb
+
+    from .figures import LABEL_COLOURS
+
+    lines = ["# kneeflow segmentation labels (load with labels.nii.gz in 3D Slicer)", "0 background 0 0 0 0"]
+    for value, name in sorted(names.items()):
+        red, green, blue = (int(round(255 * c)) for c in to_rgb(LABEL_COLOURS.get(name, "yellow")))
+        lines.append(f"{value} {name} {red} {green} {blue} 255")
+    return "\n".join(lines) + "\n"
 
 
 def _pose_errors(poses: dict, reference_poses_path: Path, cad: dict) -> dict:
