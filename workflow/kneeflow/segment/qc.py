@@ -34,41 +34,66 @@ def _with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float) -> trimesh.Trime
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def point_to_surface_distance(points: np.ndarray, mesh: trimesh.Trimesh, candidates: int = 12,
-                              chunk: int = 50000, max_edge_m: float = 1.5e-3) -> np.ndarray:
-    """Unsigned distance (m) from each point to the mesh surface.
+class SurfaceQuery:
+    """Exact unsigned point-to-surface distances (m) to one mesh, prepared once for many queries.
 
     Exact point-to-triangle distances (trimesh) over the ``candidates`` triangles whose
     centroids are nearest the point (a KD-tree), after subdividing long edges to at most
     ``max_edge_m`` so that the closest triangle is always among them (slivers of CAD or
     convex-hull meshes would defeat a centroid search); memory stays bounded.
     """
-    from scipy.spatial import cKDTree
 
-    points = np.asarray(points, dtype=float)
-    if len(points) == 0:
-        return np.zeros(0)
-    mesh = _with_short_edges(mesh, max_edge_m)
-    tree = cKDTree(mesh.triangles_center)
-    k = min(candidates, len(mesh.faces))
-    triangles = mesh.triangles
-    out = np.empty(len(points))
-    for start in range(0, len(points), chunk):
-        block = points[start:start + chunk]
-        _, index = tree.query(block, k=k)
-        index = index.reshape(len(block), k)
-        nearest = trimesh.triangles.closest_point(triangles[index.ravel()], np.repeat(block, k, axis=0))
-        distance = np.linalg.norm(nearest - np.repeat(block, k, axis=0), axis=1).reshape(len(block), k)
-        out[start:start + chunk] = distance.min(axis=1)
-    return out
+    def __init__(self, mesh: trimesh.Trimesh, candidates: int = 12, max_edge_m: float = 1.5e-3):
+        from scipy.spatial import cKDTree
+
+        self.mesh = _with_short_edges(mesh, max_edge_m)
+        self.triangles = self.mesh.triangles
+        self.tree = cKDTree(self.mesh.triangles_center)
+        self.k = min(candidates, len(self.mesh.faces))
+        self.max_edge_m = float(self.mesh.edges_unique_length.max())
+
+    def within(self, points: np.ndarray, radius_m: float) -> np.ndarray:
+        """Boolean mask of the points closer than ``radius_m`` to the surface.
+
+        A point whose nearest triangle centroid is beyond ``radius_m`` plus the longest edge
+        is certainly farther (a centroid lies within one edge length of every point of its
+        triangle), so only the others need exact distances.
+        """
+        points = np.asarray(points, dtype=float)
+        centroid_distance, _ = self.tree.query(points, k=1, distance_upper_bound=radius_m + self.max_edge_m)
+        near = np.isfinite(centroid_distance)
+        result = np.zeros(len(points), bool)
+        if near.any():
+            result[near] = self.distance(points[near]) < radius_m
+        return result
+
+    def distance(self, points: np.ndarray, chunk: int = 50000) -> np.ndarray:
+        points = np.asarray(points, dtype=float)
+        out = np.empty(len(points))
+        for start in range(0, len(points), chunk):
+            block = points[start:start + chunk]
+            _, index = self.tree.query(block, k=self.k)
+            index = index.reshape(len(block), self.k)
+            repeated = np.repeat(block, self.k, axis=0)
+            nearest = trimesh.triangles.closest_point(self.triangles[index.ravel()], repeated)
+            distance = np.linalg.norm(nearest - repeated, axis=1).reshape(len(block), self.k)
+            out[start:start + chunk] = distance.min(axis=1)
+        return out
+
+
+def point_to_surface_distance(points: np.ndarray, mesh) -> np.ndarray:
+    """Unsigned distance (m) from each point to a mesh surface (a trimesh or a :class:`SurfaceQuery`)."""
+    query = mesh if isinstance(mesh, SurfaceQuery) else SurfaceQuery(mesh)
+    return query.distance(points)
 
 
 def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
                                n_samples: int = 20000, seed: int = 0,
-                               exclude_near: list[trimesh.Trimesh] | None = None,
+                               exclude_near: list | None = None,
                                exclude_radius_m: float = 0.0, point_filter=None) -> dict:
     """Mean and 95th-percentile symmetric surface distance (mm) between two surfaces.
 
+    ``exclude_near`` may hold prepared :class:`SurfaceQuery` objects (reused across calls).
     Points are sampled evenly on both surfaces, each measured to the other surface
     (exact point-to-triangle), and pooled. Points within ``exclude_radius_m`` of any
     mesh in ``exclude_near`` (e.g. metal, which replaces bone) are left out, and so are
@@ -83,8 +108,9 @@ def symmetric_surface_distance(mesh_a: trimesh.Trimesh, mesh_b: trimesh.Trimesh,
         keep_a &= point_filter(a)
         keep_b &= point_filter(b)
     for other in exclude_near or []:
-        keep_a &= point_to_surface_distance(a, other) > exclude_radius_m
-        keep_b &= point_to_surface_distance(b, other) > exclude_radius_m
+        other = other if isinstance(other, SurfaceQuery) else SurfaceQuery(other)
+        keep_a &= ~other.within(a, exclude_radius_m)
+        keep_b &= ~other.within(b, exclude_radius_m)
     d_ab = point_to_surface_distance(a[keep_a], mesh_b)
     d_ba = point_to_surface_distance(b[keep_b], mesh_a)
     pooled = np.concatenate([d_ab, d_ba]) * 1e3

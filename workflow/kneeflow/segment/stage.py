@@ -21,7 +21,7 @@ from ..provenance import provenance, staged_directory, write_json
 from .labels import (BONES, LABEL_VALUES, AutoSegmentationSettings, LabelMap, auto_segment,
                      load_label_map)
 from .figures import segmentation_overview
-from .qc import inside_volume_filter, mesh_summary, symmetric_surface_distance
+from .qc import SurfaceQuery, inside_volume_filter, mesh_summary, symmetric_surface_distance
 from .surface import MeshingSettings, nearest_label_partition, structure_surface
 
 log = logging.getLogger("kneeflow.segment")
@@ -203,7 +203,7 @@ def surface_distance_qc(meshes: dict, reference_dir, settings: SegmentSettings,
     for component in ("femoral_component", "tibial_tray"):
         path = reference_dir / f"{component}.stl"
         if path.is_file():
-            metal_refs.append(load_mesh(path, units="m", field=f"reference {component}"))
+            metal_refs.append(SurfaceQuery(load_mesh(path, units="m", field=f"reference {component}")))
     results = {}
     for name in BONES:
         path = reference_dir / f"{name}.stl"
