@@ -14,8 +14,9 @@ Every class reproduces the evaluation of the OpenSim 4.x class of the same name 
     ``spline``/``seval``, *Computer Methods for Mathematical Computations*, 1977). It passes through
     every point and is C2 on ``[x0, xn-1]``. End conditions (n > 3): the third derivative at each
     end equals the third derivative of the cubic through the four points nearest that end (from
-    third divided differences), so a cubic polynomial is reproduced exactly; n = 3 sets the end
-    "third derivative" terms to zero (the parabola-like FMM case); n = 2 is the straight line.
+    third divided differences), so a cubic polynomial is reproduced exactly and four points give
+    their interpolating cubic; with n = 3 the end terms vanish, which makes the second derivative
+    constant (the interpolating parabola); n = 2 is the straight line.
     Outside the data both extrapolate *linearly* with the end slope (second derivative 0).
     OpenSim's ``NaturalCubicSpline`` runs the very same code as ``SimmSpline`` (despite its name it
     does not impose zero end curvature), so both share one implementation here.

@@ -143,15 +143,6 @@ class TransformAxis:
     function: Function
     rotation: bool
 
-    def value(self, coordinate_values: list) -> np.ndarray:
-        """f(q) for this axis (``coordinate_values`` in the order of ``coordinates``)."""
-        if not self.coordinates:
-            return self.function.evaluate(0.0)
-        if len(self.coordinates) != 1:
-            raise InputError(None, f"TransformAxis {self.name}", "at most one coordinate per axis",
-                             ", ".join(self.coordinates))
-        return self.function.evaluate(coordinate_values[0])
-
 
 @dataclass
 class Coordinate:
@@ -669,11 +660,12 @@ class _Reader:
         known = self.known_frame_paths()
         if candidate in known:
             return candidate
-        # Legacy forms: a bare name, or a path whose last component names a unique frame.
-        leaf = ref.rstrip("/").split("/")[-1]
-        hits = [p for p in known if p.rsplit("/", 1)[-1] == leaf]
-        if len(hits) == 1:
-            return hits[0]
+        # Legacy form: a bare name that is not a relative path names a unique frame.
+        hits = []
+        if "/" not in ref:
+            hits = [p for p in known if p.rsplit("/", 1)[-1] == ref]
+            if len(hits) == 1:
+                return hits[0]
         raise self.error(field_, "the path of an existing frame (body, ground or offset frame)",
                          f"{ref!r}" + (" (ambiguous)" if hits else ""))
 
@@ -1100,9 +1092,7 @@ class _Reader:
                     func_elem = child
                     break
             default_func = LinearFunction(1.0, 0.0) if coords else Constant(0.0)
-            func = self.function(func_elem, where, default=default_func)
-            if func.n_args == 0 and coords:
-                pass        # a Constant ignores its coordinate
+            func = self.function(func_elem, where, default=default_func)   # a Constant ignores q
             axes.append(TransformAxis(axis_name, coords, vec / norm, func, i < 3))
         for start in (0, 3):
             a, b, c = (axes[start + k].axis for k in range(3))
@@ -1192,6 +1182,10 @@ class _Reader:
     def read_path(self, elem: ET.Element, where: str, coordinates: dict) -> GeometryPath:
         gp = elem.find("GeometryPath")
         if gp is None:
+            others = [c for c in elem if isinstance(c.tag, str) and c.tag.endswith("Path")]
+            if others:                  # e.g. OpenSim 4.5's FunctionBasedPath
+                self.unsupported_element(others[0], f"path of {where}")
+                return GeometryPath(points=[], wraps=[])
             raise self.error(f"{where}/GeometryPath", "a GeometryPath with path points", "none")
         gp_where = f"{where}/{gp.get('name', 'geometrypath')}"
         points = []
