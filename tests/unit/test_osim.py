@@ -78,6 +78,49 @@ def test_simm_spline_three_points_is_the_parabola_and_two_points_the_line():
     assert np.allclose(line.derivative([0.0, 2.0]), 0.5) and np.allclose(line.derivative(2.0, 2), 0)
 
 
+def test_simm_spline_four_points_is_the_interpolating_cubic():
+    xk = np.array([0.0, 0.7, 1.1, 2.5])
+    yk = np.array([0.3, -0.2, 0.9, 0.1])
+    lagrange = np.polyfit(xk, yk, 3)
+    t = np.linspace(0, 2.5, 26)
+    assert np.allclose(F.SimmSpline(xk, yk)(t), np.polyval(lagrange, t), atol=1e-12)
+
+
+def _fmm_reference(xk, yk, t):
+    """Independent FMM spline: second derivatives M from the interior C2 equations plus
+    s'''(x0) = 6 f[x0..x3] and s'''(xn-1) = 6 f[xn-4..xn-1] (third divided differences)."""
+    n = xk.size
+    h = np.diff(xk)
+    A = np.zeros((n, n))
+    rhs = np.zeros(n)
+    for i in range(1, n - 1):
+        A[i, i - 1:i + 2] = h[i - 1], 2 * (h[i - 1] + h[i]), h[i]
+        rhs[i] = 6 * ((yk[i + 1] - yk[i]) / h[i] - (yk[i] - yk[i - 1]) / h[i - 1])
+
+    def dd3(x, y):
+        d1 = np.diff(y) / np.diff(x)
+        d2 = np.diff(d1) / (x[2:] - x[:-2])
+        return (d2[1] - d2[0]) / (x[3] - x[0])
+
+    A[0, :2] = -1 / h[0], 1 / h[0]
+    rhs[0] = 6 * dd3(xk[:4], yk[:4])
+    A[-1, -2:] = -1 / h[-1], 1 / h[-1]
+    rhs[-1] = 6 * dd3(xk[-4:], yk[-4:])
+    M = np.linalg.solve(A, rhs)
+    k = np.clip(np.searchsorted(xk, t, side="right") - 1, 0, n - 2)
+    a, b, hk = xk[k + 1] - t, t - xk[k], h[k]
+    return (M[k] * a**3 / (6 * hk) + M[k + 1] * b**3 / (6 * hk)
+            + (yk[k] / hk - M[k] * hk / 6) * a + (yk[k + 1] / hk - M[k + 1] * hk / 6) * b)
+
+
+def test_simm_spline_matches_an_independent_fmm_solution():
+    rng = np.random.default_rng(3)
+    xk = np.cumsum(rng.uniform(0.1, 0.6, 9))
+    yk = rng.normal(size=9)
+    t = np.linspace(xk[0], xk[-1], 200)
+    assert np.allclose(F.SimmSpline(xk, yk)(t), _fmm_reference(xk, yk, t), atol=1e-12)
+
+
 def test_simm_spline_interpolates_is_c2_and_extrapolates_linearly():
     # The knee_l tibial translation spline of DM.osim (irregular data).
     xk = np.array([-0.174533, 0, 0.174533, 0.349066, 0.523599, 0.698132, 0.872665, 1.0472, 1.22173,
@@ -481,6 +524,41 @@ def test_reversed_joint_gives_the_same_pose(tmp_path, mini):
     assert np.allclose(body_transforms(m, q)["foot"], body_transforms(mini, q)["foot"], atol=1e-12)
 
 
+_JOINT_CASES = {
+    # type: (coordinate values, hand-computed X_FM)
+    "FreeJoint": ([0.3, -0.2, 0.5, 0.1, 0.2, -0.3], lambda q: _T(_Rx(q[0]) @ _Ry(q[1]) @ _Rz(q[2]), q[3:])),
+    "BallJoint": ([0.3, -0.2, 0.5], lambda q: _T(_Rx(q[0]) @ _Ry(q[1]) @ _Rz(q[2]))),
+    "GimbalJoint": ([0.1, 0.7, -0.4], lambda q: _T(_Rx(q[0]) @ _Ry(q[1]) @ _Rz(q[2]))),
+    "UniversalJoint": ([0.4, -0.6], lambda q: _T(_Rx(q[0]) @ _Ry(q[1]))),
+    "PinJoint": ([0.8], lambda q: _T(_Rz(q[0]))),
+    "SliderJoint": ([0.05], lambda q: _T(p=(q[0], 0, 0))),
+    "PlanarJoint": ([0.3, 0.1, -0.2], lambda q: _T(_Rz(q[0]), (q[1], q[2], 0))),
+    "WeldJoint": ([], lambda q: np.eye(4)),
+}
+
+
+@pytest.mark.parametrize("jtype", sorted(_JOINT_CASES))
+def test_standard_joint_types(tmp_path, jtype):
+    values, expected = _JOINT_CASES[jtype]
+    coords = "".join(f"<Coordinate name='q{i}'><default_value>{v}</default_value></Coordinate>"
+                     for i, v in enumerate(values))
+    text = f"""<OpenSimDocument Version="40000"><Model name="j"><Ground name="ground"/>
+      <BodySet><objects><Body name="b"><mass>1</mass></Body></objects></BodySet>
+      <JointSet><objects><{jtype} name="j">
+        <socket_parent_frame>p</socket_parent_frame><socket_child_frame>c</socket_child_frame>
+        <coordinates>{coords}</coordinates>
+        <frames>
+          <PhysicalOffsetFrame name="p"><socket_parent>/ground</socket_parent><translation>0.1 0.2 0.3</translation><orientation>0.3 0 0</orientation></PhysicalOffsetFrame>
+          <PhysicalOffsetFrame name="c"><socket_parent>/bodyset/b</socket_parent><translation>0 -0.1 0</translation><orientation>0 0 0.2</orientation></PhysicalOffsetFrame>
+        </frames>
+      </{jtype}></objects></JointSet></Model></OpenSimDocument>"""
+    m = parse_osim(_write(tmp_path, text, f"{jtype}.osim"))
+    assert m.joints["j"].type == jtype and m.coordinate_names == [f"q{i}" for i in range(len(values))]
+    want = (_T(_Rx(0.3), (0.1, 0.2, 0.3)) @ expected(np.array(values, float))
+            @ np.linalg.inv(_T(_Rz(0.2), (0, -0.1, 0))))
+    assert np.allclose(body_transforms(m)["b"], want, atol=1e-12)
+
+
 UNSUPPORTED = """
    <HuntCrossleyForce name="foot_floor"><appliesForce>true</appliesForce></HuntCrossleyForce>
    <Ligament name="old_style"><resting_length>0.1</resting_length></Ligament>
@@ -562,3 +640,16 @@ def test_stand_alone_marker_and_force_sets(tmp_path, mini):
                       "<CoordinateActuator name=\"r\"><coordinate>knee_angle</coordinate><optimal_force>5</optimal_force></CoordinateActuator>"
                       "</objects></ForceSet></OpenSimDocument>")
     assert parse_force_set(forces, mini)["r"].properties["optimal_force"] == 5
+
+
+def test_module_cli_summary_and_skip_flag(tmp_path, capsys):
+    from kneeflow.ms.osim import main
+
+    path = _write(tmp_path, MINI.replace("__EXTRA_FORCES__", UNSUPPORTED), "cli.osim")
+    assert main([str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "HuntCrossleyForce 'foot_floor'" in err and "--skip-unsupported" in err
+    assert main([str(path), "--skip-unsupported"]) == 0
+    import json
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["bodies"] == 3 and len(summary["skipped"]) == 2

@@ -626,7 +626,7 @@ class _Reader:
         self.offset_specs[path] = (name, parent_ref, path, translation, orientation)
         self.scan_components(elem, path)
 
-    def scan_components(self, elem: ET.Element, owner_path: str, where_label: str | None = None):
+    def scan_components(self, elem: ET.Element, owner_path: str):
         """Subcomponents of a frame-like component: offset frames, geometry, wrap objects."""
         comps = elem.find("components")
         for child in self.set_objects(comps) if comps is not None else []:
@@ -651,7 +651,7 @@ class _Reader:
             else:
                 self.unsupported_element(child, f"in {owner_path}/WrapObjectSet")
 
-    def lookup(self, owner_path: str, ref: str, field_: str, kinds=("frame",)) -> str:
+    def lookup(self, owner_path: str, ref: str, field_: str) -> str:
         """Resolve a socket reference to a known frame path."""
         ref = (ref or "").strip()
         if not ref:
@@ -770,12 +770,14 @@ class _Reader:
             joint_elems.append((elem, jpath))
 
         # model-level components and ComponentSet
-        for holder, prefix in ((model.find("components"), ""), (model.find("ComponentSet"), "/componentset")):
+        component_set = model.find("ComponentSet")
+        set_prefix = "/" + (component_set.get("name") or "miscmodelcomponents") if component_set is not None else ""
+        for holder, prefix in ((model.find("components"), ""), (component_set, set_prefix)):
             for elem in self.set_objects(holder):
                 if elem.tag == "PhysicalOffsetFrame":
-                    self.add_offset_frame(elem, prefix or "")
+                    self.add_offset_frame(elem, prefix)
                 else:
-                    self.unsupported_element(elem, "components" if not prefix else "ComponentSet")
+                    self.unsupported_element(elem, "ComponentSet" if prefix else "components")
 
         # contact geometry frames are needed before forces reference them; read them now
         contact_meshes: dict[str, ContactMesh] = {}
