@@ -1,5 +1,4 @@
 """Config and subject-table validation: one clear message naming the field."""
-import shutil
 
 import pytest
 import yaml

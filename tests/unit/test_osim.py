@@ -642,14 +642,14 @@ def test_stand_alone_marker_and_force_sets(tmp_path, mini):
     assert parse_force_set(forces, mini)["r"].properties["optimal_force"] == 5
 
 
-def test_module_cli_summary_and_skip_flag(tmp_path, capsys):
-    from kneeflow.ms.osim import main
+def test_cli_summary_and_skip_flag(tmp_path, capsys):
+    from kneeflow.cli import main
 
     path = _write(tmp_path, MINI.replace("__EXTRA_FORCES__", UNSUPPORTED), "cli.osim")
-    assert main([str(path)]) == 2
+    assert main(["osim", str(path)]) == 2
     err = capsys.readouterr().err
     assert "HuntCrossleyForce 'foot_floor'" in err and "--skip-unsupported" in err
-    assert main([str(path), "--skip-unsupported"]) == 0
+    assert main(["osim", str(path), "--skip-unsupported"]) == 0
     import json
     summary = json.loads(capsys.readouterr().out)
     assert summary["bodies"] == 3 and len(summary["skipped"]) == 2

@@ -76,6 +76,12 @@ def _cmd_segment(args) -> dict:
             "timings_s": qc["timings_s"]}
 
 
+def _cmd_osim(args) -> dict:
+    from .ms.osim import parse_osim
+
+    return parse_osim(args.model, skip_unsupported=args.skip_unsupported).summary()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kneeflow", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"kneeflow {__version__}")
@@ -114,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--reference", help="folder of reference meshes <structure>.stl (+ poses.json) for QC")
     segment.add_argument("--config", help="YAML config; its 'segment:' section is used")
     segment.set_defaults(func=_cmd_segment)
+
+    osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
+    osim.add_argument("model", help="OpenSim 4.x model file")
+    osim.add_argument("--skip-unsupported", action="store_true",
+                      help="skip element types kneeflow cannot import (they are listed in the summary)")
+    osim.set_defaults(func=_cmd_osim)
     return parser
 
 
@@ -130,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     if summary is not None and not args.quiet:
         from .provenance import to_jsonable
 
-        print(json.dumps(to_jsonable(summary), indent=2))
+        try:
+            print(json.dumps(to_jsonable(summary), indent=2))
+        except BrokenPipeError:  # e.g. piped into `head`
+            sys.stderr.close()
     return 0
 
 

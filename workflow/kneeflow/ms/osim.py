@@ -32,11 +32,8 @@ are recorded in ``model.skipped``.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import posixpath
-import sys
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
@@ -1420,27 +1417,3 @@ def parse_force_set(path, model: OsimModel | None = None) -> dict[str, ForceReco
                          f"({', '.join(SIMPLE_FORCE_TYPES)})", "; ".join(unsupported))
     return out
 
-
-# ---------------------------------------------------------------------------------------------
-# command line: python -m kneeflow.ms.osim MODEL.osim [--skip-unsupported]
-# ---------------------------------------------------------------------------------------------
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m kneeflow.ms.osim",
-                                     description="Read an OpenSim .osim model and print its summary (JSON).")
-    parser.add_argument("model")
-    parser.add_argument("--skip-unsupported", action="store_true",
-                        help="skip element types kneeflow cannot read (listed in the summary)")
-    args = parser.parse_args(argv)
-    try:
-        model = parse_osim(args.model, skip_unsupported=args.skip_unsupported)
-    except InputError as exc:
-        print(f"kneeflow: error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(model.summary(), indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -18,7 +18,7 @@ from ..errors import InputError
 from ..imaging.volume import Volume, load_volume, save_volume
 from ..meshio import load_mesh, repair_closed_mesh, save_mesh
 from ..provenance import provenance, staged_directory, write_json
-from .labels import (BONES, LABEL_VALUES, AutoSegmentationSettings, LabelMap, auto_segment,
+from .labels import (BONES, AutoSegmentationSettings, LabelMap, auto_segment,
                      load_label_map)
 from .figures import segmentation_overview
 from .qc import SurfaceQuery, inside_volume_filter, mesh_summary, symmetric_surface_distance
