@@ -1,0 +1,186 @@
+"""Tibiofemoral contact force from muscle forces and inverse dynamics, with a medial/lateral split.
+
+The classic musculoskeletal estimate (e.g. Winby et al. 2009, J Biomech 42:2294; also
+Kutzner/Bergmann-style validations, Lerner et al. 2015): at each frame the load carried by the
+articular contact is what the net intersegmental load at the knee leaves after the muscles that
+cross the knee have taken their share. Everything is expressed in the tibia frame, about the knee
+centre O, as loads acting **on the tibia** (the distal side of the joint):
+
+    F_ID = J + sum_m F_m u_m                        (forces)
+    M_ID = M_J + sum_m (p_m - O) x F_m u_m          (moments about O)
+
+* ``F_ID``, ``M_ID``: net intersegmental force and moment exerted on the tibia by the proximal
+  side, from inverse dynamics of the shank + foot (for example ``F_ID = m_d a_d - GRF - m_d g``
+  summed over the distal segments, rotated into the tibia frame); M_ID may be omitted (then only
+  the total force is meaningful and the split is made as if M_ID = 0).
+* ``F_m`` (N, tendon force, >= 0) and ``u_m``: unit vector of the force muscle m applies to the
+  tibia where its path crosses the joint (from the tibial side point towards the next point of the
+  path, as produced by the path module); ``p_m`` a point on that line of action (e.g. the tibial
+  via/insertion point); lines through O when no points are given.
+* ``J``: the tibiofemoral contact force (femur on tibia); ``compressive = -J . e_long`` (N, positive
+  when the femur pushes the tibia distally) with ``e_long`` the tibial long axis (default +y, the
+  OpenSim convention).
+
+Medial/lateral split (Winby et al. 2009: two contact points on the plateau, typically 20 mm medial
+and lateral of the knee centre): the compressive force is carried by two forces along -e_long at
+the medial and lateral contact points C_M, C_L, whose moment about the frontal-plane (anterior-
+posterior) axis ``e_ap = e_long x e_ml`` must balance what the muscles leave of M_ID:
+
+    F_M + F_L = compressive
+    F_M d_M + F_L d_L + h s_ml = M_fr = e_ap . (M_ID - sum_m (p_m - O) x F_m u_m)
+
+with ``e_ml`` the unit medial->lateral direction (C_L - C_M, made perpendicular to e_long),
+``d = (C - O) . e_ml`` the signed lateral offsets of the contact points, ``h`` their mean height
+``(C - O) . e_long`` and ``s_ml = J . e_ml`` the mediolateral contact shear (whose moment about
+e_ap does not depend on how it is shared between the condyles). Hence
+
+    F_L = (M_fr - h s_ml - compressive d_M) / (d_L - d_M),   F_M = compressive - F_L.
+
+A negative compartment force means the frontal-plane moment cannot be balanced by compression of
+both condyles (lift-off); it is reported as computed and flagged in ``liftoff``. The moment
+components that the two contact forces cannot balance (sagittal, transverse and what remains of the
+frontal one; carried by ligaments and the contact shear distribution in reality) are returned as
+``unbalanced_moment``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["TibiofemoralReaction", "tibiofemoral_reaction", "WINBY_CONTACT_OFFSET"]
+
+WINBY_CONTACT_OFFSET = 0.020   # m, medial/lateral contact points either side of the knee centre
+
+
+@dataclass
+class TibiofemoralReaction:
+    """Per-frame tibiofemoral loads in the tibia frame (n frames)."""
+    contact_force: np.ndarray       # (n, 3) J, femur on tibia, N
+    muscle_force: np.ndarray        # (n, 3) resultant of the knee-crossing muscle forces on the tibia
+    compressive: np.ndarray         # (n,) -J . e_long, N
+    shear: np.ndarray               # (n, 3) part of J perpendicular to e_long
+    total: np.ndarray               # (n,) |J|
+    medial: np.ndarray              # (n,) medial compartment compressive force, N
+    lateral: np.ndarray             # (n,) lateral compartment compressive force, N
+    frontal_moment: np.ndarray      # (n,) M_fr about e_ap left for the contact, N m
+    unbalanced_moment: np.ndarray   # (n, 3) M_ID - muscle moments - moments of the two contact forces
+    liftoff: np.ndarray             # (n,) bool: a compartment force is negative
+    long_axis: np.ndarray           # (3,)
+    ml_axis: np.ndarray             # (n, 3) medial -> lateral
+    ap_axis: np.ndarray             # (n, 3) e_long x e_ml
+
+
+def _frames(x, name, n, source, width=3):
+    a = np.asarray(x, dtype=float)
+    if a.shape == (width,):
+        a = np.broadcast_to(a, (n, width))
+    if a.shape != (n, width) or not np.all(np.isfinite(a)):
+        raise InputError(source, name, f"finite values of shape ({width},) or ({n}, {width})", str(a.shape))
+    return a
+
+
+def _unit(v, eps=1e-12):
+    nrm = np.linalg.norm(v, axis=-1, keepdims=True)
+    if np.any(nrm < eps):
+        raise ValueError("zero vector")
+    return v / nrm
+
+
+def tibiofemoral_reaction(muscle_forces, lines_of_action, intersegmental_force,
+                          intersegmental_moment=None, *, medial_point=(0.0, 0.0, -WINBY_CONTACT_OFFSET),
+                          lateral_point=(0.0, 0.0, WINBY_CONTACT_OFFSET), muscle_points=None,
+                          knee_centre=(0.0, 0.0, 0.0), long_axis=(0.0, 1.0, 0.0), crosses_knee=None,
+                          source=None) -> TibiofemoralReaction:
+    """Tibiofemoral contact force and its medial/lateral split per frame (see the module doc).
+
+    Parameters (tibia frame, SI)
+    ----------------------------
+    muscle_forces : (n, m) tendon forces, N (NaN rows, e.g. failed static-optimisation frames,
+        propagate as NaN)
+    lines_of_action : (n, m, 3) unit vectors of the forces on the tibia
+    intersegmental_force : (n, 3) net force on the tibia from the proximal side (inverse dynamics)
+    intersegmental_moment : (n, 3) net moment on the tibia about the knee centre, or None (zero)
+    medial_point, lateral_point : (3,) or (n, 3) contact points; defaults +-20 mm along z
+        (right knee, OpenSim axes; pass the points of the subject's plateau frame)
+    muscle_points : (n, m, 3) or (m, 3) points on the lines of action, or None (through the centre)
+    knee_centre : (3,) or (n, 3); long_axis : (3,) tibial long axis (proximal positive)
+    crosses_knee : (m,) bool mask of muscles to include (default all)
+    """
+    F = np.asarray(muscle_forces, dtype=float)
+    if F.ndim != 2:
+        raise InputError(source, "muscle_forces", "an array (n_frames, n_muscles)", str(F.shape))
+    n, m = F.shape
+    U = np.asarray(lines_of_action, dtype=float)
+    if U.shape != (n, m, 3) or not np.all(np.isfinite(U)):
+        raise InputError(source, "lines_of_action", f"finite unit vectors of shape ({n}, {m}, 3)", str(U.shape))
+    norms = np.linalg.norm(U, axis=2)
+    if np.any(np.abs(norms - 1.0) > 1e-6):
+        raise InputError(source, "lines_of_action", "unit vectors", f"norms in [{norms.min():g}, {norms.max():g}]")
+    if np.any(F[np.isfinite(F)] < -1e-9):
+        raise InputError(source, "muscle_forces", "tensile (non-negative) forces", f"min {np.nanmin(F):g}")
+    F_id = _frames(intersegmental_force, "intersegmental_force", n, source)
+    M_id = np.zeros((n, 3)) if intersegmental_moment is None else _frames(
+        intersegmental_moment, "intersegmental_moment", n, source)
+    O = _frames(knee_centre, "knee_centre", n, source)
+    CM = _frames(medial_point, "medial_point", n, source)
+    CL = _frames(lateral_point, "lateral_point", n, source)
+    e_long = np.asarray(long_axis, dtype=float)
+    if e_long.shape != (3,) or not np.all(np.isfinite(e_long)) or np.linalg.norm(e_long) == 0:
+        raise InputError(source, "long_axis", "a non-zero vector (3,)", str(e_long.shape))
+    e_long = e_long / np.linalg.norm(e_long)
+    if crosses_knee is None:
+        mask = np.ones(m, dtype=bool)
+    else:
+        mask = np.asarray(crosses_knee, dtype=bool)
+        if mask.shape != (m,):
+            raise InputError(source, "crosses_knee", f"a boolean mask of length {m}", str(mask.shape))
+    if muscle_points is None:
+        Pm = np.broadcast_to(O[:, None, :], (n, m, 3))
+    else:
+        Pm = np.asarray(muscle_points, dtype=float)
+        if Pm.shape == (m, 3):
+            Pm = np.broadcast_to(Pm, (n, m, 3))
+        if Pm.shape != (n, m, 3) or not np.all(np.isfinite(Pm)):
+            raise InputError(source, "muscle_points", f"finite points of shape ({n}, {m}, 3) or ({m}, 3)",
+                             str(np.shape(muscle_points)))
+
+    Fk = np.where(mask[None, :], F, 0.0)
+    f_vec = Fk[:, :, None] * U                                   # (n, m, 3)
+    muscle_force = f_vec.sum(axis=1)
+    muscle_moment = np.cross(Pm - O[:, None, :], f_vec).sum(axis=1)
+    J = F_id - muscle_force
+    compressive = -(J @ e_long)
+    shear = J + compressive[:, None] * e_long[None, :]
+
+    ml = CL - CM
+    ml = ml - (ml @ e_long)[:, None] * e_long[None, :]
+    try:
+        e_ml = _unit(ml)
+    except ValueError:
+        raise InputError(source, "medial_point/lateral_point",
+                         "distinct contact points separated across the long axis", "coincident points") from None
+    e_ap = np.cross(e_long[None, :], e_ml)
+    d_M = np.einsum("ij,ij->i", CM - O, e_ml)
+    d_L = np.einsum("ij,ij->i", CL - O, e_ml)
+    h = 0.5 * ((CM - O) @ e_long + (CL - O) @ e_long)
+    s_ml = np.einsum("ij,ij->i", J, e_ml)
+    M_left = M_id - muscle_moment
+    M_fr = np.einsum("ij,ij->i", M_left, e_ap)
+    lateral = (M_fr - h * s_ml - compressive * d_M) / (d_L - d_M)
+    medial = compressive - lateral
+    # moments of the two compartment forces (along -e_long) and of the shear (at mean height)
+    JM = -medial[:, None] * e_long[None, :]
+    JL = -lateral[:, None] * e_long[None, :]
+    C_mid = 0.5 * (CM + CL)
+    contact_moment = np.cross(CM - O, JM) + np.cross(CL - O, JL) + np.cross(C_mid - O, shear)
+    unbalanced = M_left - contact_moment
+    with np.errstate(invalid="ignore"):
+        liftoff = (medial < 0) | (lateral < 0)
+    return TibiofemoralReaction(contact_force=J, muscle_force=muscle_force, compressive=compressive,
+                                shear=shear, total=np.linalg.norm(J, axis=1), medial=medial,
+                                lateral=lateral, frontal_moment=M_fr, unbalanced_moment=unbalanced,
+                                liftoff=liftoff, long_axis=e_long, ml_axis=e_ml, ap_axis=e_ap)
