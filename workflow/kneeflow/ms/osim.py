@@ -353,6 +353,7 @@ class OsimModel:
     skipped: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)   # controllers, probes (no mechanics)
     warnings: list[str] = field(default_factory=list)
+    scaling: dict | None = None                   # set by ms.scaling.scale_model (scale factors, offsets)
 
     @property
     def coordinate_names(self) -> list[str]:
