@@ -76,6 +76,23 @@ def _cmd_segment(args) -> dict:
             "timings_s": qc["timings_s"]}
 
 
+def _cmd_ms(args) -> dict:
+    from .ms.stage import run_ms
+
+    section = dict(_read_config(args.config).get("ms", {}))
+    if args.skip_unsupported:
+        section["skip_unsupported"] = True
+    if args.time_range:
+        section["time_range_s"] = list(args.time_range)
+    qc = run_ms(args.model, args.markers, args.out, grf_path=args.grf, external_loads_path=args.external_loads,
+                reserves_path=args.reserves, secondary_table=args.secondary_table,
+                geometry_dir=args.geometry, config_section=section)
+    return {"ik": {k: qc["ik"][k] for k in ("n_frames",) if k in qc["ik"]},
+            "far_markers": [m["marker"] for m in qc["far_markers"]],
+            "frames_failed": len(qc["frames_failed"]), "timings_s": qc["timings_s"],
+            "secondary_coordinates": qc["secondary_coordinates"]}
+
+
 def _cmd_osim(args) -> dict:
     from .ms.osim import parse_osim
 
@@ -120,6 +137,20 @@ def build_parser() -> argparse.ArgumentParser:
     segment.add_argument("--reference", help="folder of reference meshes <structure>.stl (+ poses.json) for QC")
     segment.add_argument("--config", help="YAML config; its 'segment:' section is used")
     segment.set_defaults(func=_cmd_segment)
+
+    ms = sub.add_parser("ms", help="stage 2: markers (+ ground reactions) -> IK, ID, muscle forces")
+    ms.add_argument("--model", required=True, help="OpenSim model (.osim)")
+    ms.add_argument("--markers", required=True, help="marker trajectories (.trc or .c3d)")
+    ms.add_argument("--grf", help="ground reactions (.sto/.mot)")
+    ms.add_argument("--external-loads", help="OpenSim external-loads XML (which force acts on which body)")
+    ms.add_argument("--reserves", help="reserve actuators (OpenSim ForceSet of CoordinateActuators)")
+    ms.add_argument("--secondary-table", help="knee secondary coordinates over flexion (CSV)")
+    ms.add_argument("--geometry", help="folder of the model's contact meshes (derives the patellofemoral coupling)")
+    ms.add_argument("--time-range", type=float, nargs=2, metavar=("START_S", "END_S"))
+    ms.add_argument("--skip-unsupported", action="store_true", help="skip model elements kneeflow cannot import")
+    ms.add_argument("--out", required=True, help="output folder")
+    ms.add_argument("--config", help="YAML config; its 'ms:' section is used")
+    ms.set_defaults(func=_cmd_ms)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
     osim.add_argument("model", help="OpenSim 4.x model file")
