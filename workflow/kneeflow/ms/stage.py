@@ -79,13 +79,15 @@ class MSResult:
 
 
 def default_so_coordinates(model, coupled: set[str]) -> list[str]:
-    """Unlocked coordinates spanned by at least one muscle, without the ground joint's and coupled ones."""
+    """Unlocked coordinates spanned by at least one muscle, without the ground joint's, the coupled
+    ones and the knee secondary coordinates (their generalised forces are carried by contact and
+    ligaments in the knee model, not by muscles)."""
     from .inverse_dynamics import _ground_coordinates
+    from .inverse_kinematics import knee_secondary_coordinates
     from .paths import spanning_mask
 
-    ground = set(_ground_coordinates(model))
-    candidates = [c for c, coord in model.coordinates.items()
-                  if c not in ground and c not in coupled and not coord.locked]
+    excluded = set(_ground_coordinates(model)) | set(coupled) | set(knee_secondary_coordinates(model))
+    candidates = [c for c, coord in model.coordinates.items() if c not in excluded and not coord.locked]
     mask = spanning_mask(model, [m.path for m in model.muscles.values()], candidates)
     return [c for i, c in enumerate(candidates) if mask[:, i].any()]
 
