@@ -30,3 +30,13 @@ segment:
   qc_samples: 20000             # points per surface for distance QC
   qc_metal_exclusion_mm: 3.0    # bone surface this close to metal is not compared
   seed: 0
+
+ms:                             # musculoskeletal stage (kneeflow ms)
+  max_gap_s: 0.1                # marker gaps up to this long are filled by spline; longer: error
+  marker_cutoff_hz: 6.0         # zero-lag Butterworth low-pass of markers (null: none)
+  coordinate_cutoff_hz: 6.0     # low-pass of IK coordinates before differentiation (as OpenSim ID)
+  far_marker_threshold_mm: 30.0 # markers farther than this from the model on average are flagged
+  reserve_optimal_force: 1.0    # N m (N) per coordinate without a reserve in the reserve file
+  reserve_weight: 1.0
+  volume_weighted: false        # activations weighted by muscle volume (COMAK)
+  skip_unsupported: false       # skip .osim elements kneeflow cannot import (listed in qc.json)

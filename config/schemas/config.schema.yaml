@@ -43,3 +43,26 @@ properties:
       qc_samples: {type: integer, minimum: 100, maximum: 1000000, default: 20000}
       qc_metal_exclusion_mm: {type: number, minimum: 0, maximum: 20, default: 3.0}
       seed: {type: integer, minimum: 0, default: 0}
+  ms:
+    type: object
+    additionalProperties: false
+    properties:
+      max_gap_s: {type: number, minimum: 0, maximum: 5, default: 0.1}
+      marker_cutoff_hz: {type: [number, "null"], exclusiveMinimum: 0, maximum: 100, default: 6.0}
+      coordinate_cutoff_hz: {type: number, exclusiveMinimum: 0, maximum: 100, default: 6.0}
+      far_marker_threshold_mm: {type: number, exclusiveMinimum: 0, maximum: 500, default: 30.0}
+      reserve_optimal_force: {type: number, exclusiveMinimum: 0, default: 1.0}
+      reserve_weight: {type: number, exclusiveMinimum: 0, default: 1.0}
+      volume_weighted: {type: boolean, default: false}
+      skip_unsupported: {type: boolean, default: false}
+      marker_weights:
+        type: object
+        additionalProperties: {type: number, minimum: 0}
+      time_range_s:
+        type: array
+        items: {type: number}
+        minItems: 2
+        maxItems: 2
+      so_coordinates:
+        type: array
+        items: {type: string}

@@ -212,8 +212,11 @@ def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path
                              "only one of them")
         storage = read_storage(grf_path)
         forces, _datafile = read_external_loads(external_loads_path, known_bodies=set(model.bodies))
-        window = settings.time_range_s or (markers.time_s[0], markers.time_s[-1])
-        check_time_coverage(np.asarray(window, float), storage.time_s, grf_path)
+        times = markers.time_s
+        if settings.time_range_s:
+            start, stop = settings.time_range_s
+            times = times[(times >= start) & (times <= stop)]
+        check_time_coverage(times, storage.time_s, grf_path)
         loads = loads_from_external_loads(storage, forces, model)
     reserves = None
     if reserves_path:
