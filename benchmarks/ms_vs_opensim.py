@@ -1,0 +1,130 @@
+"""Benchmark: static optimisation (and the stage's timing) against OpenSim 4.6 on DM_ngait_tmf_slow1.
+
+Runs kneeflow's inverse dynamics, muscle geometry and static optimisation on OpenSim's own IK
+coordinates (``benchmarks/results/opensim_dm.npz`` from ``opensim_reference.py``) with OpenSim's
+settings (secondary knee and patellofemoral coordinates locked at their defaults, ligaments out,
+the model's reserve actuators, activation exponent 2, rigid tendon with muscle physiology,
+passive fibre force left out and OpenSim's pennation evaluation, as OpenSim's
+StaticOptimization does), and writes ``benchmarks/results/ms_vs_opensim.json``: per-muscle force
+RMS difference as a percentage of that muscle's OpenSim peak, the correlation of the ten largest
+muscles, and the time per frame of both.
+
+Usage: ``.venv/bin/python benchmarks/ms_vs_opensim.py`` (after ``opensim_reference.py --model dm``)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+DM = REPO.parent / "shared" / "data" / "grand_challenge_DM"
+LIMITS = {"force_rms_percent_of_peak": 5.0, "r_ten_largest": 0.98, "speedup_per_frame": 30.0}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reference", default=str(REPO / "benchmarks" / "results" / "opensim_dm.npz"))
+    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "ms_vs_opensim.json"))
+    args = parser.parse_args(argv)
+    reference = Path(args.reference)
+    if not reference.is_file() or not (DM / "DM.osim").is_file():
+        print(f"ms_vs_opensim: {reference} or {DM} missing; run benchmarks/opensim_reference.py first",
+              file=sys.stderr)
+        return 0
+    sys.path.insert(0, str(REPO / "workflow"))
+    from kneeflow.ms.inverse_dynamics import inverse_dynamics, loads_from_external_loads
+    from kneeflow.ms.motion_io import read_external_loads, read_storage
+    from kneeflow.ms.muscle_model import RigidTendonMuscles
+    from kneeflow.ms.osim import parse_force_set, parse_osim
+    from kneeflow.ms.paths import moment_arms, muscle_tendon_lengths, spanning_mask
+    from kneeflow.ms.static_optimization import solve_static_optimization
+
+    ref = np.load(reference, allow_pickle=False)
+    summary = json.loads(reference.with_suffix(".json").read_text())
+    model = parse_osim(DM / "DM.osim")
+    names = [str(n) for n in ref["coordinate_names"]]
+    q_ik = ref["ik_q"]
+    t_ik = ref["ik_time"]
+    so_time = ref["so_time"]
+    locked = set(str(n) for n in ref["locked_coordinate_names"])
+    motion = DM / "motion"
+    storage = read_storage(motion / "DM_ngait_tmf_slow1_grf.sto")
+    forces, _ = read_external_loads(motion / "DM_ngait_tmf_slow1_external_loads.xml", set(model.bodies))
+    loads = loads_from_external_loads(storage, forces, model)
+
+    t0 = time.perf_counter()
+    dynamics = inverse_dynamics(model, t_ik, q_ik, loads, cutoff_hz=6.0, coordinate_names=names,
+                                output_time_s=so_time)
+    t_id = time.perf_counter() - t0
+    muscles = [str(m) for m in ref["muscle_names"]]
+    candidates = [c for c in names if c not in locked and not model.coordinates[c].locked]
+    mask = spanning_mask(model, [model.muscles[m].path for m in muscles], candidates)
+    so_coords = [c for i, c in enumerate(candidates) if mask[:, i].any()]
+
+    t0 = time.perf_counter()
+    q = dynamics.q
+    lengths = muscle_tendon_lengths(model, q, muscles)
+    velocities = np.gradient(lengths, dynamics.time_s, axis=0)
+    arms, _ = moment_arms(model, q, muscle_names=muscles, coordinate_names=so_coords)
+    t_geometry = time.perf_counter() - t0
+    tau = np.stack([dynamics.column(c) for c in so_coords], axis=1)
+    reserve_records = parse_force_set(DM / "DM_reserve_actuators.xml", model)
+    reserve_by_coordinate = {r.properties.get("coordinate"): float(r.properties.get("optimal_force", 1.0))
+                             for r in reserve_records.values() if r.type == "CoordinateActuator"}
+    reserves = np.array([reserve_by_coordinate.get(c, np.nan) for c in so_coords])
+    rigid = RigidTendonMuscles([model.muscles[m] for m in muscles], opensim_millard_pennation_quirk=True)
+    gain, _passive = rigid.force_coefficients(lengths, velocities)
+    t0 = time.perf_counter()
+    so = solve_static_optimization(arms, gain, np.zeros_like(gain), tau, reserves)
+    t_so = time.perf_counter() - t0
+
+    ours = so.muscle_forces
+    theirs = ref["so_forces"]
+    good = ~ref["so_failed"] & so.ok
+    per_muscle = {}
+    for j, name in enumerate(muscles):
+        peak = float(np.max(np.abs(theirs[good, j])))
+        rms = float(np.sqrt(np.mean((ours[good, j] - theirs[good, j]) ** 2)))
+        corr = float(np.corrcoef(ours[good, j], theirs[good, j])[0, 1]) if peak > 1e-6 else float("nan")
+        per_muscle[name] = {"peak_opensim_N": peak, "rms_N": rms,
+                            "rms_percent_of_peak": 100 * rms / peak if peak > 1e-6 else None, "r": corr}
+    largest = sorted(muscles, key=lambda m: -per_muscle[m]["peak_opensim_N"])[:10]
+    opensim_ms = float(summary["so"]["per_frame_ms_mean"])
+    ours_ms = 1e3 * float(np.mean(so.solve_time))
+    figures = {
+        "model": "DM.osim (Fregly et al. 2012), trial DM_ngait_tmf_slow1",
+        "settings": "OpenSim IK coordinates; knee secondary and pf_r locked at defaults; ligaments out; "
+                    "DM_reserve_actuators.xml; sum of squared activations and reserve controls; rigid tendon, "
+                    "no passive force, OpenSim's pennation evaluation (as OpenSim's StaticOptimization)",
+        "limits": LIMITS, "frames_compared": int(good.sum()), "so_coordinates": so_coords,
+        "per_muscle": per_muscle,
+        "worst_rms_percent_of_peak": max((v["rms_percent_of_peak"] or 0) for v in per_muscle.values()),
+        "ten_largest": {m: per_muscle[m]["r"] for m in largest},
+        "min_r_ten_largest": min(per_muscle[m]["r"] for m in largest),
+        "speed": {"opensim_so_per_frame_ms": opensim_ms, "kneeflow_so_per_frame_ms": ours_ms,
+                  "speedup": opensim_ms / ours_ms, "kneeflow_id_s": t_id,
+                  "kneeflow_muscle_geometry_s": t_geometry, "kneeflow_so_s": t_so, "frames": int(len(so_time))},
+        "kneeflow_failed_frames": [int(i) for i in np.flatnonzero(~so.ok)],
+        "opensim_failed_frames": [int(i) for i in np.flatnonzero(ref["so_failed"])],
+    }
+    figures["checks"] = {
+        "force_rms": figures["worst_rms_percent_of_peak"] <= LIMITS["force_rms_percent_of_peak"],
+        "r_ten_largest": figures["min_r_ten_largest"] >= LIMITS["r_ten_largest"],
+        "speedup": figures["speed"]["speedup"] >= LIMITS["speedup_per_frame"],
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(figures, indent=2) + "\n")
+    print(json.dumps({k: figures[k] for k in ("worst_rms_percent_of_peak", "ten_largest", "min_r_ten_largest",
+                                              "speed", "checks")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
