@@ -15,10 +15,12 @@ include: "rules/common.smk"
 
 wildcard_constraints:
     subject="|".join(SUBJECTS),
+    trial="[^/]+",
 
 
 include: "rules/demo.smk"
 include: "rules/segment.smk"
+include: "rules/musculoskeletal.smk"
 
 
 rule all:

@@ -3,6 +3,7 @@
 # when the values it depends on change.
 
 subjects: config/subjects.tsv   # one row per subject (see config/README.md)
+trials: config/trials.tsv       # one row per motion trial (musculoskeletal stage)
 
 demo:                           # the generated demo subject (resources/demo/)
   seed: 0

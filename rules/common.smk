@@ -5,7 +5,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(workflow.basedir) / "workflow"))  # kneeflow importable without install
 
-from kneeflow.config import load_subjects, select_subjects, validate_config
+from kneeflow.config import load_subjects, load_trials, select_subjects, validate_config
 from kneeflow.errors import InputError
 
 try:
@@ -16,6 +16,10 @@ try:
         SUBJECTS_TABLE = Path(workflow.basedir) / SUBJECTS_TABLE  # the table shipped with the workflow
     SUBJECTS = load_subjects(SUBJECTS_TABLE, Path(workflow.basedir) / "config/schemas/subjects.schema.yaml")
     RUN_SUBJECTS = select_subjects(SUBJECTS, config.get("run_subjects"))
+    TRIALS_TABLE = Path(config.get("trials", "config/trials.tsv"))
+    if not TRIALS_TABLE.is_absolute() and not TRIALS_TABLE.exists():
+        TRIALS_TABLE = Path(workflow.basedir) / TRIALS_TABLE
+    TRIALS = load_trials(TRIALS_TABLE, Path(workflow.basedir) / "config/schemas/trials.schema.yaml", SUBJECTS)
 except InputError as error:
     raise WorkflowError(f"kneeflow: {error}") from None
 
@@ -45,10 +49,24 @@ def segment_inputs(wildcards):
     return files
 
 
+MS_OUTPUTS = ["ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "qc.json"]
+
+
+def ms_inputs(wildcards):
+    """Files the musculoskeletal stage of one trial reads (optional ones only when given)."""
+    row = TRIALS[(wildcards.subject, wildcards.trial)]
+    return {key: row[key] for key in ("model", "markers", "grf", "external_loads", "reserves", "secondary_table")
+            if key in row}
+
+
 def all_targets():
     targets = []
     for sid in RUN_SUBJECTS:
-        targets += expand("results/{subject}/meshes/{bone}.stl", subject=sid, bone=BONES)
-        targets += expand("results/{subject}/segmentation/{name}",
-                          subject=sid, name=["labels.nii.gz", "landmarks.json", "qc.json"])
+        if "image" in SUBJECTS[sid]:
+            targets += expand("results/{subject}/meshes/{bone}.stl", subject=sid, bone=BONES)
+            targets += expand("results/{subject}/segmentation/{name}",
+                              subject=sid, name=["labels.nii.gz", "landmarks.json", "qc.json"])
+        for (trial_subject, trial) in TRIALS:
+            if trial_subject == sid:
+                targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)
     return targets

@@ -7,6 +7,9 @@ properties:
   subjects:
     type: string
     description: path of the subject table (TSV)
+  trials:
+    type: string
+    description: path of the trial table (TSV); empty table = no musculoskeletal trials
   run_subjects:
     type: array
     items: {type: string}

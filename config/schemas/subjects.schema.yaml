@@ -1,13 +1,13 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
 title: one row of config/subjects.tsv
 type: object
-required: [subject_id, side, mass_kg, height_m, image]
+required: [subject_id, side, mass_kg, height_m]
 properties:
   subject_id: {type: string, pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$", description: "folder name under results/"}
   side: {enum: [right, left]}
   mass_kg: {type: number, minimum: 20, maximum: 250}
   height_m: {type: number, minimum: 1.0, maximum: 2.3, description: "metres (not cm)"}
-  image: {type: string, minLength: 1, description: "CT volume, NIfTI"}
+  image: {type: string, minLength: 1, description: "CT volume, NIfTI (subjects without one skip segmentation)"}
   labels: {type: string, description: "optional label map on the image grid"}
   label_table: {type: string, description: "label names for the label map"}
   cad_femoral_component: {type: string}
@@ -15,4 +15,3 @@ properties:
   cad_tibial_insert: {type: string, description: "insert CAD in the tray's CAD frame"}
   cad_patellar_component: {type: string, description: "metal-backed patellar component only"}
   reference_meshes: {type: string, description: "folder of reference <structure>.stl (+ poses.json) for QC"}
-  trials: {type: string}

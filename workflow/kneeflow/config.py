@@ -116,3 +116,29 @@ def resolve(path: str | None, base_dir) -> str | None:
     if not path:
         return None
     return path if os.path.isabs(path) else str(Path(base_dir) / path) if base_dir else path
+
+
+def load_trials(table_path, schema_path, subjects: dict[str, dict]) -> dict[tuple[str, str], dict]:
+    """Read the trial table into {(subject_id, trial): row}; a missing or empty table means no trials."""
+    import pandas as pd
+
+    table_path = Path(table_path)
+    if not table_path.is_file():
+        return {}
+    frame = pd.read_csv(table_path, sep="\t", dtype=str, keep_default_na=False, comment="#")
+    trials: dict[tuple[str, str], dict] = {}
+    for index, record in enumerate(frame.to_dict("records"), start=2):
+        row = {k: v.strip() for k, v in record.items() if isinstance(v, str) and v.strip()}
+        label = f"row {index} ('{row.get('subject_id', '?')}/{row.get('trial', '?')}')."
+        check_against_schema(row, schema_path, table_path, prefix=label)
+        if row["subject_id"] not in subjects:
+            raise InputError(table_path, label + "subject_id", "a subject of the subject table: " + ", ".join(subjects),
+                             repr(row["subject_id"]))
+        if ("grf" in row) != ("external_loads" in row):
+            raise InputError(table_path, label + "external_loads", "grf and external_loads given together",
+                             "only one of them")
+        key = (row["subject_id"], row["trial"])
+        if key in trials:
+            raise InputError(table_path, label + "trial", "unique trial names per subject", f"'{row['trial']}' twice")
+        trials[key] = row
+    return trials

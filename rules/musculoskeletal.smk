@@ -1,0 +1,26 @@
+# Stage 2: markers (+ ground reactions) -> IK, ID, muscle forces, per trial of config/trials.tsv.
+
+
+rule musculoskeletal:
+    input:
+        unpack(ms_inputs),
+    output:
+        ik="results/{subject}/ms/{trial}/ik.csv",
+        id="results/{subject}/ms/{trial}/id.csv",
+        forces="results/{subject}/ms/{trial}/muscle_forces.csv",
+        activations="results/{subject}/ms/{trial}/activations.csv",
+        qc=report("results/{subject}/ms/{trial}/qc.json", category="Musculoskeletal",
+                  caption="../workflow/report/ms_qc.rst"),
+    params:
+        ms=config.get("ms", {}),
+        geometry=lambda wc: TRIALS[(wc.subject, wc.trial)].get("geometry"),
+        out=lambda wc: f"results/{wc.subject}/ms/{wc.trial}",
+    log:
+        "logs/{subject}/ms_{trial}.log",
+    benchmark:
+        "benchmarks/results/{subject}/ms_{trial}.tsv"
+    threads: 1
+    conda:
+        "../envs/musculoskeletal.yaml"
+    script:
+        "../workflow/scripts/musculoskeletal.py"
