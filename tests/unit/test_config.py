@@ -53,8 +53,8 @@ def _write_table(tmp_path, rows):
 
 
 def test_missing_required_field(tmp_path, schemas):
-    path = _write_table(tmp_path, [["s1", "right", "70", "1.7", ""]])
-    with pytest.raises(InputError, match=r"row 2 \('s1'\)\.image: expected a value \(required field\)"):
+    path = _write_table(tmp_path, [["s1", "right", "70", "", "ct.nii.gz"]])
+    with pytest.raises(InputError, match=r"row 2 \('s1'\)\.height_m: expected a value \(required field\)"):
         load_subjects(path, schemas / "subjects.schema.yaml")
 
 
@@ -94,3 +94,21 @@ def test_snakemake_reports_bad_config_in_one_message(repo, tmp_path):
                             capture_output=True, text=True)
     assert result.returncode != 0
     assert "segment.metal_threshold_hu: expected >= 1000" in (result.stdout + result.stderr)
+
+
+def test_trial_of_unknown_subject(tmp_path, schemas):
+    from kneeflow.config import load_trials
+
+    path = tmp_path / "trials.tsv"
+    path.write_text("subject_id\ttrial\tmodel\tmarkers\nnobody\twalk\tm.osim\tw.trc\n")
+    with pytest.raises(InputError, match=r"subject_id: expected a subject of the subject table: demo"):
+        load_trials(path, schemas / "trials.schema.yaml", {"demo": {}})
+
+
+def test_trial_with_grf_but_no_external_loads(tmp_path, schemas):
+    from kneeflow.config import load_trials
+
+    path = tmp_path / "trials.tsv"
+    path.write_text("subject_id\ttrial\tmodel\tmarkers\tgrf\ndemo\twalk\tm.osim\tw.trc\tg.sto\n")
+    with pytest.raises(InputError, match=r"external_loads: expected grf and external_loads given together"):
+        load_trials(path, schemas / "trials.schema.yaml", {"demo": {}})
