@@ -49,7 +49,21 @@ Yamaguchi GT, Zajac FE (1989) J Biomech 22:1-10):
 
   Solved with ``scipy.optimize.least_squares`` (Levenberg-Marquardt), starting from the default
   pose at the model's default flexion, then warm-started from the neighbouring angle (linearly
-  extrapolated from the two previous solutions) up and down the grid.
+  extrapolated from the two previous solutions) up and down the grid. An angle whose residual
+  stays above ``tol_m`` raises :class:`~kneeflow.errors.InputError` naming the angle and the
+  residuals; per-angle residuals, tendon length, minimum signed distance and the force ratios
+  F_tendon/F_quadriceps and F_contact/F_quadriceps are kept in ``coupling.diagnostics``.
+
+Details and assumptions: the quadriceps' previous path points on other bodies than the femur
+(rectus femoris on the pelvis) are placed at the model's default hip coordinates; wrap cylinders
+on the femur whose axis is the femoral z axis are used in the sagittal projection (the tangent
+from the insertion, on the side of the cylinder's quadrant), other wrap objects are ignored (and
+listed in ``diagnostics["notes"]``). The soft minimum keeps the residual smooth where the nearest
+patellar point changes; with ``softmin_mm = 0.03`` the true minimum stays within about 0.05 mm of
+its target on DM. Only the patellar points within 12 ``softmin_mm`` (+ ``margin_mm``) of the
+nearest take part (farther ones weigh less than exp(-12)); their candidate triangles are kept
+while the patella moves less than ``margin_mm / 2`` (each solution is then checked with fresh
+searches).
 """
 
 from __future__ import annotations
@@ -121,14 +135,17 @@ class SecondaryCoupling:
             raise InputError(where, self.flexion_coordinate, "at least 2 flexion values",
                              str(self.flexion.size))
         if not np.all(np.isfinite(self.flexion)) or np.any(np.diff(self.flexion) <= 0):
-            raise InputError(where, self.flexion_coordinate, "finite, strictly increasing flexion values (rad)",
+            raise InputError(where, self.flexion_coordinate,
+                             "finite, strictly increasing flexion values (rad)",
                              np.array2string(self.flexion, precision=4, threshold=8))
         if self.flexion_coordinate in self.values:
-            raise InputError(where, self.flexion_coordinate, "the flexion coordinate only as the first column",
+            raise InputError(where, self.flexion_coordinate,
+                             "the flexion coordinate only as the first column",
                              "it also among the coupled coordinates")
         for name, v in self.values.items():
             if v.shape != self.flexion.shape:
-                raise InputError(where, name, f"{self.flexion.size} values (one per flexion row)", str(v.size))
+                raise InputError(where, name, f"{self.flexion.size} values (one per flexion row)",
+                                 str(v.size))
             if not np.all(np.isfinite(v)):
                 raise InputError(where, name, "finite numbers", "NaN or infinity")
         self._y = (np.column_stack([self.values[k] for k in self.values]) if self.values
@@ -225,28 +242,31 @@ class SecondaryCoupling:
         if not path.is_file():
             raise InputError(path, "file", "an existing CSV table of secondary coordinates", "no such file")
         with open(path, newline="") as fh:
-            rows = [r for r in csv.reader(line for line in fh
-                                          if line.strip() and not line.lstrip().startswith("#"))]
+            numbered = [(n, line) for n, line in enumerate(fh, start=1)
+                        if line.strip() and not line.lstrip().startswith("#")]
+        rows = [(n, r) for (n, _), r in zip(numbered, csv.reader(line for _, line in numbered))]
         if not rows:
             raise InputError(path, "header", "a header row: knee_flex_<side>, then coordinate names",
                              "an empty file")
-        header = [h.strip() for h in rows[0]]
+        header = [h.strip() for h in rows[0][1]]
         if len(header) < 2 or not header[0].startswith("knee_flex"):
-            raise InputError(path, "header", "first column knee_flex_<side> (rad), then one column per coordinate",
-                             ",".join(header[:4]))
+            raise InputError(path, "header", "first column knee_flex_<side> (rad), then one column "
+                             "per coordinate", ",".join(header[:4]))
         dup = sorted({h for h in header if header.count(h) > 1})
         if dup or any(not h for h in header):
-            raise InputError(path, "header", "unique, non-empty column names", ",".join(dup) or "an empty name")
+            raise InputError(path, "header", "unique, non-empty column names",
+                             ",".join(dup) or "an empty name")
         data = []
-        for i, row in enumerate(rows[1:], start=2):
+        for line_no, row in rows[1:]:
             if len(row) != len(header):
-                raise InputError(path, f"row {i}", f"{len(header)} values", str(len(row)))
+                raise InputError(path, f"line {line_no}", f"{len(header)} values", str(len(row)))
             try:
                 data.append([float(c) for c in row])
             except ValueError:
-                raise InputError(path, f"row {i}", "numbers", ",".join(row)) from None
+                raise InputError(path, f"line {line_no}", "numbers", ",".join(row)) from None
         if len(data) < 2:
-            raise InputError(path, "rows", "at least 2 rows of flexion and coordinate values", str(len(data)))
+            raise InputError(path, "rows", "at least 2 rows of flexion and coordinate values",
+                             str(len(data)))
         arr = np.asarray(data)
         return cls(flexion=arr[:, 0], values={h: arr[:, j] for j, h in enumerate(header) if j > 0},
                    source=f"table: {path}", flexion_coordinate=header[0])
@@ -289,7 +309,8 @@ class _SignedSurface:
 
     Closest points among the triangles of the ``k`` nearest centroids (as
     :class:`~kneeflow.segment.qc.SurfaceQuery`); the sign is that of the closest face's normal
-    (times ``orientation``), the outward normal the distance gradient (continuous in the point).
+    (times ``orientation``), the outward normal the vertex normals interpolated at the closest
+    point (continuous along the surface).
     A *patch* fixes the points and their candidate triangles at one pose so that the many
     evaluations of a solve near that pose skip the tree searches.
     """
@@ -299,6 +320,8 @@ class _SignedSurface:
 
         self.query = SurfaceQuery(mesh)
         self.normals = np.asarray(self.query.mesh.face_normals)
+        self.faces = np.asarray(self.query.mesh.faces)
+        self.vertex_normals = np.asarray(self.query.mesh.vertex_normals)
         self.orientation = 1.0
         # no point of a triangle is farther than this from its centroid, so a point's distance
         # to the nearest centroid exceeds its distance to the surface by at most this much
@@ -324,16 +347,18 @@ class _SignedSurface:
         dist = np.linalg.norm(closest - points[rows], axis=1)
         starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
         d = np.minimum.reduceat(dist, starts)
-        # the first pair of each row attaining its minimum
-        hit = dist == d[rows]
-        pick = np.full(len(points), -1)
-        pick[rows[::-1][hit[::-1]]] = np.flatnonzero(hit)[::-1]
+        hit = dist == d[rows]                  # a pair of each row attaining its minimum
+        pick = np.empty(len(points), dtype=int)
+        pick[rows[hit]] = np.flatnonzero(hit)
         c = closest[pick]
-        face_n = self.normals[tris[pick]] * self.orientation
-        diff = points - c
-        sign = np.where(np.einsum("ij,ij->i", diff, face_n) < 0, -1.0, 1.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            n = np.where(d[:, None] > 1e-7, sign[:, None] * diff / d[:, None], face_n)
+        face = tris[pick]
+        sign = np.where(np.einsum("ij,ij->i", points - c, self.normals[face]) * self.orientation < 0,
+                        -1.0, 1.0)
+        # the outward normal at the closest point, interpolated from the vertex normals (smooth
+        # along the surface, unlike the face normals, and defined for touching points)
+        bary = trimesh.triangles.points_to_barycentric(self.query.triangles[face], c)
+        n = np.einsum("ij,ijk->ik", bary, self.vertex_normals[self.faces[face]])
+        n *= self.orientation / np.linalg.norm(n, axis=1, keepdims=True)
         return sign * d, c, n
 
     def patch(self, points: np.ndarray, band_m: float, margin_m: float = 0.0):
@@ -345,19 +370,26 @@ class _SignedSurface:
         """
         import trimesh
 
-        near = self._near(points, band_m)
         k = self.query.k
-        _, index = self.query.tree.query(points[near], k=k)
-        index = index.reshape(len(near), k)
-        block = np.repeat(points[near], k, axis=0)
-        closest = trimesh.triangles.closest_point(self.query.triangles[index.ravel()], block)
-        dist = np.linalg.norm(closest - block, axis=1).reshape(len(near), k)
-        best = dist.argmin(axis=1)
-        rows = np.arange(len(near))
-        d = dist[rows, best]
-        side = np.einsum("ij,ij->i", points[near] - closest.reshape(len(near), k, 3)[rows, best],
-                         self.normals[index[rows, best]] * self.orientation)
-        sd = np.where(side < 0, -d, d)
+        depth = 0.0
+        for _ in range(6):
+            # a penetrating point is as far from the surface as it is deep: widen the search
+            # until it covers the deepest one
+            near = self._near(points, band_m + depth)
+            _, index = self.query.tree.query(points[near], k=k)
+            index = index.reshape(len(near), k)
+            block = np.repeat(points[near], k, axis=0)
+            closest = trimesh.triangles.closest_point(self.query.triangles[index.ravel()], block)
+            dist = np.linalg.norm(closest - block, axis=1).reshape(len(near), k)
+            best = dist.argmin(axis=1)
+            rows = np.arange(len(near))
+            d = dist[rows, best]
+            side = np.einsum("ij,ij->i", points[near] - closest.reshape(len(near), k, 3)[rows, best],
+                             self.normals[index[rows, best]] * self.orientation)
+            sd = np.where(side < 0, -d, d)
+            if -sd.min() <= depth + 1e-9:
+                break
+            depth = -sd.min()
         keep = np.flatnonzero(sd <= sd.min() + band_m)
         need = dist[keep] <= d[keep][:, None] + margin_m + 1e-12
         return near[keep], np.nonzero(need)[0], index[keep][need]
@@ -471,12 +503,30 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
                                    tol_m: float = 1e-6, max_nfev: int = 200) -> SecondaryCoupling:
     """Patellofemoral (and, at their defaults, tibiofemoral secondary) coordinates over flexion.
 
-    See the module docstring for the conditions. ``femur_mesh``/``patella_mesh`` replace the
-    model's contact meshes (path or trimesh, in the same frame as the mesh they replace);
-    ``gap_m`` replaces the default-pose contact distance; ``tendon`` lists the patellar-tendon
+    ``model``: an OpenSim-JAM-like model with joints ``knee_<side>`` (femur -> tibia) and
+    ``pf_<side>`` (femur -> patella), six coordinates each, a contact mesh on the femur and one on
+    the patella (the pair of a contact force between them, if there is one), patellar-tendon
+    ligaments and quadriceps inserting on the patella. ``geometry_dir``: the folder of the contact
+    mesh files. ``flexion_deg``: the table's rows (degrees, increasing). The conditions are in the
+    module docstring.
+
+    Options: ``femur_mesh``/``patella_mesh`` replace the model's contact meshes (path or trimesh,
+    in the frame of the mesh they replace); ``gap_m`` replaces the default-pose contact distance
+    (negative: a penetration depth; the soft-minimum target is set so that the true minimum is
+    ``gap_m`` at the default pose's spread of distances); ``tendon`` names the patellar-tendon
     ligaments (default: every ligament between the patella and the tibia) and ``quadriceps`` the
-    muscles (default: every muscle with a path point on the patella). A flexion angle whose
-    residual stays above ``tol_m`` raises :class:`InputError`.
+    muscles (default: every muscle with a path point on the patella); ``softmin_mm`` and
+    ``margin_mm`` as in the module docstring; ``tol_m``: the largest residual accepted.
+
+    Returns a :class:`SecondaryCoupling` over ``flexion_deg`` with all 11 secondary coordinates
+    (``source`` starting ``"derived: "``); ``diagnostics`` holds per-row arrays
+    (``knee_flex_deg``, ``residual_tendon_m``, ``residual_contact_m``, ``residual_moment_m``,
+    ``nfev``, ``patch_rebuilds``, ``tendon_length_m``, ``tendon_length_change_m``,
+    ``strand_length_change_mean_m``, ``min_signed_distance_m``, ``penetration_m``,
+    ``tendon_to_quadriceps_force``, ``contact_to_quadriceps_force``, ``quadriceps_wrapped``) and
+    the solution at the model's default flexion, the targets, the tendon strands and quadriceps
+    used, notes and the run time. Raises :class:`InputError` for a model or files that do not
+    fit, and for a flexion angle whose residual stays above ``tol_m``.
     """
     from scipy.optimize import least_squares
 
@@ -531,7 +581,8 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
     pat_c, tib_c = pat_att.mean(axis=0), tib_att.mean(axis=0)
 
     # ---- per-angle poses of the femur-fixed quantities ------------------------------------------
-    flex_grid = np.deg2rad(np.asarray(flexion_deg, dtype=float).reshape(-1))
+    flex_deg_in = np.asarray(flexion_deg, dtype=float).reshape(-1)
+    flex_grid = np.deg2rad(flex_deg_in)
     _require(model, flex_grid.size >= 2 and np.all(np.diff(flex_grid) > 0), "flexion_deg",
              "at least two strictly increasing flexion angles", str(np.asarray(flexion_deg)))
     angles = np.concatenate([[flex0], flex_grid])             # index 0: the default flexion
@@ -656,12 +707,11 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
 
         def __call__(self, pts_all):
             if self.points is not None:
-                moved = np.max(np.linalg.norm(pts_all[self.idx] - self.points, axis=1))
+                moved = np.max(np.linalg.norm(pts_all - self.points, axis=1))
                 if moved <= 0.5 * margin:
                     return self.current
             self.current = surface.patch(pts_all, band + margin, margin)
-            self.idx = self.current[0]
-            self.points = pts_all[self.idx]
+            self.points = pts_all.copy()
             self.rebuilds += 1
             return self.current
 
@@ -726,7 +776,7 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
     for i in rows:
         g = info[i].geometry
         Ls = np.linalg.norm(tib_att_f[i] - _apply(g["X"], pat_att), axis=1)
-        diag["knee_flex_deg"].append(float(np.rad2deg(angles[i])))
+        diag["knee_flex_deg"].append(float(flex_deg_in[i - 1]))
         for k, v in zip(("residual_tendon_m", "residual_contact_m", "residual_moment_m"), info[i].fun):
             diag[k].append(float(v))
         diag["nfev"].append(int(info[i].nfev))
