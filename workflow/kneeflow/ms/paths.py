@@ -17,14 +17,24 @@ computes it (``computePath`` / ``applyWrapObjects`` / ``calcLengthAfterPathCompu
 * with two or more wraps, the wraps are applied in turn on the path that already carries the
   previous wraps' points, and the whole pass is repeated (at most 8 times) until the length
   changes by less than 0.5 mm; if the first wrap does not wrap and the second has an end point
-  inside its surface, their order is swapped after the first pass (OpenSim's rule).
+  inside its surface, their order is swapped after the first pass (OpenSim's rule). Cylinders
+  then run their tangent adjustment (OpenSim's non-``singleWrap`` branch), and distances to wrap
+  points use the location of the pass in which OpenSim first read them (its per-state cache of
+  ``Point::getLocationInGround`` is not refreshed when a later pass moves a wrap point); both
+  reproduce OpenSim 4.6 (checked: two spheres to 1e-12 m; cylinder + ellipsoid (+ sphere) paths to
+  ~1e-4 mm typically, ~0.3 mm where the passes oscillate, and not at all in OpenSim's own
+  runaway long-wrap cylinder cases).
 
 Wrap objects whose ``active`` flag is false are skipped. The wrap geometry of every segment of
 every path and frame of one surface type is computed in a single vectorised call, so many frames
 (or many perturbed poses, for moment arms) cost little more than one.
 
-``moment_arms(model, q, muscle_names, coordinate_names)`` gives r = -dL/dq by central differences
-(step 1e-6 rad or m). Perturbing an independent coordinate of a ``CoordinateCouplerConstraint``
+``moment_arms(model, q, muscle_names, coordinate_names)`` gives r = -dL/dq as OpenSim's
+``computeMomentArm`` does (default ``method="opensim"``: the virtual-work moment arm of its
+``MomentArmSolver``, equal to OpenSim's to ~1e-10 m on DM and Lenhart, wrapping muscles and
+patellofemoral coordinates included), or by central differences of the length
+(``method="central"``, step 1e-6 rad or m), which differs from it where OpenSim's wrap paths are
+not locally shortest or jump (see :func:`moment_arms`). Perturbing an independent coordinate of a ``CoordinateCouplerConstraint``
 moves its dependents through the coupling (as OpenSim's ``computeMomentArm`` does); for a
 dependent coordinate the partial derivative with that coupler released is returned. The mask marks
 the pairs whose path the coordinate can change: it moves some of the bodies carrying the path's
@@ -96,6 +106,12 @@ class PathSet:
     ``PathSet(model, paths, names=None)``; ``lengths(q)`` -> (n_frames, n_paths) (or (n_paths,)
     for one pose); ``geometry(q)`` -> per-path polylines (ground frame) including the wrap points
     and the surface points between them, for one pose.
+
+    Point locations, moving-point functions, conditional ranges, wrap-object dimensions and
+    ``active`` flags are read at every evaluation (so edits, e.g. calibrated attachments, take
+    effect); the path structure (points, PathWraps, their ranges and methods, the surfaces'
+    quadrants) is fixed when the PathSet is made (the module functions rebuild it when a path's
+    point or wrap list changes).
     """
 
     def __init__(self, model: OsimModel, paths, names=None):
@@ -103,7 +119,7 @@ class PathSet:
         self.paths = list(paths)
         self.names = list(names) if names is not None else [f"path{i}" for i in range(len(self.paths))]
         self._compiled = []
-        # fixed points grouped by body: body -> (point rows (k, 3) in body, [(path, point)])
+        self._offsets = np.cumsum([0] + [len(gp.points) for gp in self.paths])
         groups: dict[str, list] = {}
         self._moving = []           # (path, point index, PathPoint)
         for ip, gp in enumerate(self.paths):
@@ -118,21 +134,26 @@ class PathSet:
                 if p.type == "MovingPathPoint":
                     self._moving.append((ip, k, p))
                 else:
-                    in_body = p.frame_in_body[:3, :3] @ p.location + p.frame_in_body[:3, 3]
-                    groups.setdefault(p.body, []).append((ip, k, in_body))
-        self._fixed = {b: (np.array([g[2] for g in v]), [(g[0], g[1]) for g in v]) for b, v in groups.items()}
-        self._offsets = np.cumsum([0] + [c.npts for c in self._compiled])
+                    groups.setdefault(p.body, []).append((ip, k, p))
+        # fixed points by body: the PathPoint objects (read at every evaluation, so edited
+        # locations, e.g. calibrated attachments, take effect) and their columns
+        self._fixed = {b: ([g[2] for g in v], [self._col(g[0], g[1]) for g in v]) for b, v in groups.items()}
+        self._signature = _signature(self.paths)
+
+    def _col(self, ip, k):
+        return int(self._offsets[ip] + k)
 
     # -----------------------------------------------------------------------------------------
     def _points(self, values, poses, n):
         """Ground positions of every point of every path: (n, total_points, 3), and activity."""
         total = int(self._offsets[-1])
         pts = np.empty((n, total, 3))
-        for body, (rows, owners) in self._fixed.items():
+        for body, (points, cols) in self._fixed.items():
+            F = np.stack([p.frame_in_body for p in points])
+            loc = np.stack([p.location for p in points])
+            rows = np.einsum("kij,kj->ki", F[:, :3, :3], loc) + F[:, :3, 3]
             T = poses[body]
-            g = np.einsum("nij,kj->nki", T[:, :3, :3], rows) + T[:, None, :3, 3]
-            cols = [self._offsets[ip] + k for ip, k in owners]
-            pts[:, cols] = g
+            pts[:, cols] = np.einsum("nij,kj->nki", T[:, :3, :3], rows) + T[:, None, :3, 3]
         for ip, k, p in self._moving:
             loc = np.empty((n, 3))
             for a in range(3):
@@ -459,12 +480,21 @@ class PathSet:
 _CACHE: dict = {}
 
 
+def _signature(paths):
+    """What a PathSet's compiled structure depends on (point and wrap lists, point types)."""
+    return tuple((id(gp.points), len(gp.points), id(gp.wraps), len(gp.wraps),
+                  tuple((p.type, p.body) for p in gp.points),
+                  tuple((w.wrap_object, w.method, tuple(w.range)) for w in gp.wraps)) for gp in paths)
+
+
 def _pathset(model: OsimModel, paths, names=None) -> PathSet:
+    """A cached PathSet (point locations and wrap dimensions are read at every evaluation; the
+    cache is dropped when a path's structure changes)."""
     key = (id(model), tuple(id(p) for p in paths))
     hit = _CACHE.get(key)
     if hit is not None:
         ref, ps = hit
-        if ref() is model:
+        if ref() is model and ps._signature == _signature(paths):
             return ps
     ps = PathSet(model, paths, names)
     if len(_CACHE) > 32:
@@ -573,16 +603,21 @@ def spanning_mask(model: OsimModel, paths, coordinate_names, q=None) -> np.ndarr
 
 
 def moment_arms(model: OsimModel, q, muscle_names=None, coordinate_names=None, step: float = DEFAULT_STEP,
-                paths=None, mask=None, method: str = "central"):
+                paths=None, mask=None, method: str = "opensim"):
     """Moment arms r = -dL/dq of muscles about coordinates.
 
-    ``method="central"`` (default): central differences of the path length, step ``step``
-    (rad or m). ``method="opensim"``: the virtual-work moment arm of OpenSim's
-    ``MomentArmSolver`` (unit tension along every path segment joining two different bodies,
-    the wrap points held fixed on the wrap surface's body), which is what
-    ``GeometryPath.computeMomentArm`` returns; it needs only kinematic derivatives (by central
-    differences), so it is smooth and cheaper. The two agree wherever the wrap algorithm's
-    tangent points make the path locally shortest (then dL/dq is the segment-direction term).
+    ``method="opensim"`` (default): the virtual-work moment arm of OpenSim's ``MomentArmSolver``
+    (unit tension along every path segment joining two different bodies, wrap points held fixed
+    on the wrap surface's body, moving points with their location functions), which is what
+    ``GeometryPath.computeMomentArm`` returns and the generalized force a path's tension applies
+    in OpenSim. It needs only kinematic derivatives (central differences of body poses, step
+    ``step``), so it is smooth, unaffected by the wrap algorithms' iteration tolerances and
+    switching, and cheaper. ``method="central"``: central differences of the path length itself,
+    step ``step`` (rad or m). The two agree wherever the wrap algorithm's tangent points make the
+    path locally shortest. They differ where OpenSim's are not (0.6 mm RMS for DM's gracilis on
+    its midpoint-method ellipsoid; up to ~2 mm RMS for the quadriceps over the knee-extensor
+    cylinders about patellar translations) and where OpenSim's path length jumps (a quadrant
+    cylinder switching sides): there "central" returns the derivative of that jump.
 
     Returns ``(arms, mask)``: arms (n_frames, n_muscles, n_coords) in m (m/m for translational
     coordinates), zero where the mask is False; mask (n_muscles, n_coords) from

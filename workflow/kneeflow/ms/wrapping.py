@@ -37,17 +37,25 @@ take the same branches:
     (``mandatoryWrap``). With a ``quadrant`` the side is forced (``wrapped`` or ``mandatoryWrap``),
     including the long way round. Tangent candidates in the planes normal to the axis, slid along
     the axis onto the plane through ``p1``, ``p2`` and an apex point, then the helical path length
-    sqrt((r theta)^2 + axial^2); OpenSim 4.6 (``singleWrap``, no visualiser) skips the iterative
-    tangent adjustment of ``_make_spiral_path``, which ``adjust_tangents=True`` restores.
+    sqrt((r theta)^2 + axial^2). The turn angle is signed about +z and a long wrap takes
+    2 pi - theta, which for a negative turn is more than a full revolution: that is what OpenSim 4.6
+    returns (found by comparison with it; the older ``acos`` code gave 2 pi - |theta|). OpenSim 4.6
+    skips the iterative tangent adjustment of ``_make_spiral_path`` for paths with a single wrap
+    (``WrapResult::singleWrap``); ``adjust_tangents=True`` (used for paths with several wraps, and
+    by the torus) runs it.
 ``wrap_sphere`` (``WrapSphere::wrapLine``)
     Tangent points in the plane of ``p1``, ``p2`` and the centre, great-circle arc; unconstrained
     wraps are ``wrapped`` (not mandatory) as in OpenSim. OpenSim's far-side arc length is
     ``-(2 pi - angle) r`` (negative); that sign is kept.
 ``wrap_torus`` (``WrapTorus::wrapLine``)
     Closest point of the line to the torus' centre circle (OpenSim uses MINPACK ``lmdif`` with
-    tolerances 1e-4; here a Newton/bisection root of the same residual to 1e-12, so results may
-    differ from OpenSim by up to that tolerance), then a ``+x``-constrained cylinder of the tube
-    radius and length 10000 at that point, its +x axis pointing to the torus centre.
+    tolerances 1e-4; here a Newton root of the same residual to 1e-12, so results differ from
+    OpenSim's by up to ~1 um), then a ``+x``-constrained cylinder of the tube radius and length
+    10000 at that point, its +x axis pointing to the torus centre.
+
+Checked against OpenSim 4.6 (single-wrap paths, a few hundred random segments per case:
+ellipsoids with hybrid / midpoint / axial methods and a quadrant, cylinders unconstrained and with
+quadrants, spheres, tori): the same wrap decisions and lengths equal to 1e-15 m (torus 1e-6 m).
 
 ``PathWrap`` semantics (range, method, several wraps on one path, insertion of the two wrap points)
 live in :mod:`kneeflow.ms.paths`. Units are those of the inputs (metres in OpenSim models: the
@@ -56,7 +64,7 @@ live in :mod:`kneeflow.ms.paths`. Units are those of the inputs (metres in OpenS
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -282,27 +290,63 @@ def _closest_point_to_ellipse(a, b, u, v):
             a2g, b2g, a2u2g, b2v2g = a2[gen], b2[gen], a2u2[gen], b2v2[gen]
             inside = (ug / ag) ** 2 + (vg / bg) ** 2 < 1.0
             t = np.where(inside, 0.0, np.maximum(ag, bg) * np.sqrt(ug * ug + vg * vg))
-            P = np.empty_like(t)
-            Q = np.empty_like(t)
-            act = np.ones(t.shape, dtype=bool)
-            for _ in range(64):
-                idx = np.nonzero(act)[0]
-                if idx.size == 0:
-                    break
-                Pi = t[idx] + a2g[idx]
-                Qi = t[idx] + b2g[idx]
-                P[idx], Q[idx] = Pi, Qi
-                f = Pi * Pi * Qi * Qi - a2u2g[idx] * Qi * Qi - b2v2g[idx] * Pi * Pi
-                done = np.abs(f) < 1e-9
-                act[idx[done]] = False
-                go = ~done
-                ig = idx[go]
-                Pg, Qg = Pi[go], Qi[go]
-                fp = 2.0 * (Pg * Qg * (Pg + Qg) - a2u2g[ig] * Qg - b2v2g[ig] * Pg)
-                t[ig] -= f[go] / fp
+            P, Q, _ = _newton_eberly((a2g, b2g), (a2u2g, b2v2g), t)
             x[gen] = a2g * ug / P
             y[gen] = b2g * vg / Q
     return x, y
+
+
+def _newton_eberly(sq, weighted, t):
+    """Eberly's Newton iteration on f(t) = prod (t + a_i^2)^2 - sum a_i^2 u_i^2 prod_{j != i}
+    (t + a_j^2)^2 (2 or 3 axes), as WrapEllipsoid runs it: from ``t``, at most 64 steps, stop
+    when |f| < 1e-9. Returns the (t + a_i^2) at the stop and whether it converged; rows that do
+    not converge return the factors of their 64th evaluation (OpenSim's 2-D routine uses them,
+    the 3-D one leaves its output unchanged)."""
+    nax = len(sq)
+    n = t.size
+    outs = [np.full(n, np.nan) for _ in range(nax)]
+    conv = np.zeros(n, dtype=bool)
+    idx = np.arange(n)
+    sq = [np.asarray(x, dtype=float) for x in sq]
+    wt = [np.asarray(x, dtype=float) for x in weighted]
+    live = np.ones(n, dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for _ in range(64):
+            F = [t + s_ for s_ in sq]
+            if nax == 3:
+                P, Q, R = F
+                P2, Q2, R2 = P * P, Q * Q, R * R
+                f = P2 * Q2 * R2 - wt[0] * Q2 * R2 - wt[1] * P2 * R2 - wt[2] * P2 * Q2
+            else:
+                P, Q = F
+                P2, Q2 = P * P, Q * Q
+                f = P2 * Q2 - wt[0] * Q2 - wt[1] * P2
+            done = live & (np.abs(f) < 1e-9)
+            for o, x in zip(outs, F):
+                o[idx[live]] = x[live]            # last evaluation (kept for non-converged rows)
+            if done.any():
+                conv[idx[done]] = True
+                live &= ~done
+                if not live.any():
+                    break
+                if live.size > 256 and live.sum() < 0.6 * live.size:
+                    keep = live
+                    idx, t, live = idx[keep], t[keep], live[keep]
+                    sq = [x[keep] if x.ndim else x for x in sq]
+                    wt = [x[keep] for x in wt]
+                    F = [x[keep] for x in F]
+                    f = f[keep]
+            if nax == 3:
+                P, Q, R = F
+                PQ, PR, QR = P * Q, P * R, Q * R
+                PQR = PQ * R
+                fp = 2.0 * (PQR * (QR + PR + PQ) - wt[0] * QR * (Q + R) - wt[1] * PR * (P + R)
+                            - wt[2] * PQ * (P + Q))
+            else:
+                P, Q = F
+                fp = 2.0 * (P * Q * (P + Q) - wt[0] * Q - wt[1] * P)
+            t = np.where(live, t - f / fp, t)
+    return (*outs, conv)
 
 
 def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for_special=None):
@@ -352,31 +396,11 @@ def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for
         a2u2, b2v2, c2w2 = a2 * ug * ug, b2 * vg * vg, c2 * wg * wg
         inside = (ug / ag) ** 2 + (vg / bg) ** 2 + (wg / cg) ** 2 < 1.0
         t = np.where(inside, 0.0, np.maximum(np.maximum(ag, bg), cg) * np.sqrt(ug * ug + vg * vg + wg * wg))
-        act = np.arange(gen.size)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            for _ in range(64):
-                if act.size == 0:
-                    break
-                P = t[act] + a2[act]
-                Q = t[act] + b2[act]
-                R = t[act] + c2[act]
-                P2, Q2, R2 = P * P, Q * Q, R * R
-                f = P2 * Q2 * R2 - a2u2[act] * Q2 * R2 - b2v2[act] * P2 * R2 - c2w2[act] * P2 * Q2
-                done = np.abs(f) < 1e-9
-                if done.any():
-                    d = act[done]
-                    rows = gen[d]
-                    out[rows, 0] = a2[d] * ug[d] / P[done]
-                    out[rows, 1] = b2[d] * vg[d] / Q[done]
-                    out[rows, 2] = c2[d] * wg[d] / R[done]
-                go = ~done
-                act = act[go]
-                P, Q, R = P[go], Q[go], R[go]
-                PQ, PR, QR = P * Q, P * R, Q * R
-                PQR = PQ * R
-                fp = 2.0 * (PQR * (QR + PR + PQ) - a2u2[act] * QR * (Q + R) - b2v2[act] * PR * (P + R)
-                            - c2w2[act] * PQ * (P + Q))
-                t[act] -= f[go] / fp
+        P, Q, R, ok = _newton_eberly((a2, b2, c2), (a2u2, b2v2, c2w2), t)
+        rows = gen[ok]
+        out[rows, 0] = a2[ok] * ug[ok] / P[ok]
+        out[rows, 1] = b2[ok] * vg[ok] / Q[ok]
+        out[rows, 2] = c2[ok] * wg[ok] / R[ok]
     return out
 
 
@@ -385,21 +409,24 @@ def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for
 # ---------------------------------------------------------------------------------------------
 
 
-def _tangent_residuals(r, d1, p, a2, vs, vs4):
-    nr = 2.0 * r / a2
-    e0 = _dot(vs, r) + vs4
-    e1 = _dot(r * r, 1.0 / a2) - 1.0
-    e2 = _dot(nr, r) + d1
-    e3 = _dot(nr, p) + d1
-    ee = np.stack([e0, e1, e2, e3], axis=-1)
-    return ee, _dot(ee, ee)
+def _tangent_residuals(R, d1, P, A2, VS, V4):
+    """calcTangentPoint's four residuals (rows) and their sum of squares; column layout (3, m)."""
+    nr0, nr1, nr2 = 2.0 * R[0] / A2[0], 2.0 * R[1] / A2[1], 2.0 * R[2] / A2[2]
+    e0 = VS[0] * R[0] + VS[1] * R[1] + VS[2] * R[2] + V4
+    e1 = -1.0 + R[0] * R[0] / A2[0] + R[1] * R[1] / A2[1] + R[2] * R[2] / A2[2]
+    e2 = nr0 * R[0] + nr1 * R[1] + nr2 * R[2] + d1
+    e3 = nr0 * P[0] + nr1 * P[1] + nr2 * P[2] + d1
+    return (e0, e1, e2, e3), e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
 
 
 def _calc_tangent_points(pe, r, p, a, vs, vs4):
     """WrapEllipsoid::calcTangentPoint for many problems at once (ellipsoid centred at 0).
 
     ``pe``: (x/a)^2+... - 1 of the end point ``p``; ``r``: start points (updated copy returned);
-    ``vs``, ``vs4``: the wrapping plane vs.x + vs4 = 0. All normalised coordinates.
+    ``vs``, ``vs4``: the wrapping plane vs.x + vs4 = 0. All normalised coordinates. Each problem
+    runs OpenSim's damped Gauss-Newton iteration (4 residuals: in the plane, on the surface, and
+    the two tangency conditions; damping alpha from 0.01, x4 while the residual grows, /8 after,
+    then step doubling while it falls), to ssq <= 1e-8 or 50 outer iterations.
     """
     r = np.array(r, dtype=float, copy=True)
     on_surface = np.abs(pe) < 1e-4
@@ -407,88 +434,103 @@ def _calc_tangent_points(pe, r, p, a, vs, vs4):
     work = np.nonzero(~on_surface)[0]
     if work.size == 0:
         return r
-    rr, pp, aa, vv, v4 = r[work], p[work], a[work], vs[work], vs4[work]
-    a2 = aa * aa
-    m = rr.shape[0]
-    d1 = -_dot(2.0 * rr / a2, rr)
-    ee, ssq = _tangent_residuals(rr, d1, pp, a2, vv, v4)
+    R = r[work].T.copy()
+    P = p[work].T.copy()
+    A2 = (a[work] * a[work]).T.copy()
+    VS = vs[work].T.copy()
+    V4 = vs4[work].copy()
+    m = work.size
+    d1 = -(2.0 * R[0] / A2[0] * R[0] + 2.0 * R[1] / A2[1] * R[1] + 2.0 * R[2] / A2[2] * R[2])
+    E, ssq = _tangent_residuals(R, d1, P, A2, VS, V4)
+    E = np.array(E)
     ssqo = ssq.copy()
     alpha = np.full(m, 0.01)
     nit = np.zeros(m, dtype=int)
-    p1m = _unit(pp)                          # (p1 - m) with m = 0
-    dedth = np.zeros((m, 4, 4))
-    dedth[:, 3, 2] = 1.0
-    dedth[:, 3, 3] = 1.0
+    p1m = P / np.sqrt(P[0] * P[0] + P[1] * P[1] + P[2] * P[2])        # unit (p1 - m), m = 0
+    eye = np.arange(4)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         while True:
             act = np.nonzero((ssq > ELLIPSOID_TINY) & (nit < 50))[0]
             if act.size == 0:
                 break
             nit[act] += 1
-            ra, pa, a2a = rr[act], pp[act], a2[act]
-            D = dedth[act]
-            D[:, :3, 0] = vv[act]
-            D[:, :3, 1] = 2.0 * ra / a2a
-            D[:, :3, 2] = 2.0 * (2.0 * ra) / a2a
-            D[:, :3, 3] = 2.0 * pa / a2a
-            pcos = _dot(_unit(pa - ra), p1m[act])
+            full = act.size == m
+            Ra = R if full else R[:, act]
+            Pa = P if full else P[:, act]
+            A2a = A2 if full else A2[:, act]
+            VSa = VS if full else VS[:, act]
+            V4a = V4 if full else V4[act]
+            k = act.size
+            D = np.zeros((k, 4, 4))
+            D[:, :3, 0] = VSa.T
+            D[:, :3, 1] = (2.0 * Ra / A2a).T
+            D[:, :3, 2] = (2.0 * (2.0 * Ra) / A2a).T
+            D[:, :3, 3] = (2.0 * Pa / A2a).T
+            D[:, 3, 2] = 1.0
+            D[:, 3, 3] = 1.0
+            dv = Pa - Ra
+            dv = dv / np.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
+            pm = p1m if full else p1m[:, act]
+            pcos = dv[0] * pm[0] + dv[1] * pm[1] + dv[2] * pm[2]
             dd = np.where(pcos > 0.1, 1.0 - pcos ** 100, 1.0)
-            eea = ee[act]
-            vvec = -np.einsum("kij,kj->ki", D, eea)
+            Ea = E if full else E[:, act]
+            vvec = -np.einsum("kij,jk->ki", D, Ea)
             D2 = np.einsum("kil,kjl->kij", D, D)
-            diag = np.diagonal(D2, axis1=1, axis2=2).copy()
-            # first inner loop: increase the damping until the residual stops growing
-            ssq_a, ssqo_a, al = ssq[act].copy(), ssqo[act].copy(), alpha[act].copy()
-            d1a = d1[act].copy()
-            ra = ra.copy()
-            vt = np.zeros((act.size, 4))
-            nit2 = np.zeros(act.size, dtype=int)
-            while True:
-                i2 = np.nonzero((ssq_a >= ssqo_a) & (nit2 < 1000))[0]
-                if i2.size == 0:
-                    break
-                M = D2[i2].copy()
-                idx = np.arange(4)
-                M[:, idx, idx] = diag[i2] * (1.0 + al[i2])[:, None]
+            diag = D2[:, eye, eye].copy()
+            ssq_a = ssq[act]
+            ssqo_a = ssqo[act]
+            al = alpha[act]
+            Rn = Ra.copy()
+            d1a = d1[act]
+            vt = np.zeros((k, 4))
+            nit2 = np.zeros(k, dtype=int)
+            cond = (ssq_a >= ssqo_a) & (nit2 < 1000)
+            while cond.any():
+                M = D2.copy()
+                M[:, eye, eye] = diag * (1.0 + al)[:, None]
                 try:
-                    sol = np.linalg.solve(M, vvec[i2][..., None])[..., 0]
+                    sol = np.linalg.solve(M, vvec[..., None])[..., 0]
                 except np.linalg.LinAlgError:
-                    sol = np.einsum("kij,kj->ki", np.linalg.pinv(M), vvec[i2])
-                vt[i2] = dd[i2][:, None] * sol / 16.0
-                ra[i2] += vt[i2, :3]
-                d1a[i2] += vt[i2, 3]
-                e_new, s_new = _tangent_residuals(ra[i2], d1a[i2], pa[i2], a2a[i2], vv[act][i2], v4[act][i2])
-                eea[i2] = e_new
-                ssqo_a[i2] = ssq_a[i2]
-                ssq_a[i2] = s_new
-                al[i2] *= 4.0
-                nit2[i2] += 1
-            al /= 8.0
-            # second inner loop: extrapolate along vt while the residual keeps falling
-            fakt = np.full(act.size, 0.5)
+                    sol = np.einsum("kij,kj->ki", np.linalg.pinv(M), vvec)
+                vt = np.where(cond[:, None], dd[:, None] * sol / 16.0, vt)
+                Rt = Rn + vt[:, :3].T
+                d1t = d1a + vt[:, 3]
+                Et, st = _tangent_residuals(Rt, d1t, Pa, A2a, VSa, V4a)
+                Rn = np.where(cond, Rt, Rn)
+                d1a = np.where(cond, d1t, d1a)
+                ssqo_a = np.where(cond, ssq_a, ssqo_a)
+                ssq_a = np.where(cond, st, ssq_a)
+                al = np.where(cond, al * 4.0, al)
+                nit2 += cond
+                cond = (ssq_a >= ssqo_a) & (nit2 < 1000)
+            al = al / 8.0
+            fakt = np.full(k, 0.5)
             nit2[:] = 0
-            while True:
-                i2 = np.nonzero((ssq_a <= ssqo_a) & (nit2 < 1000))[0]
-                if i2.size == 0:
-                    break
-                fakt[i2] *= 2.0
-                ra[i2] += vt[i2, :3] * fakt[i2][:, None]
-                d1a[i2] += vt[i2, 3] * fakt[i2]
-                e_new, s_new = _tangent_residuals(ra[i2], d1a[i2], pa[i2], a2a[i2], vv[act][i2], v4[act][i2])
-                eea[i2] = e_new
-                ssqo_a[i2] = ssq_a[i2]
-                ssq_a[i2] = s_new
-                nit2[i2] += 1
-            ra -= vt[:, :3] * fakt[:, None]
-            d1a -= vt[:, 3] * fakt
-            e_new, s_new = _tangent_residuals(ra, d1a, pa, a2a, vv[act], v4[act])
-            rr[act] = ra
-            d1[act] = d1a
-            ee[act] = e_new
-            ssq[act] = s_new
-            ssqo[act] = s_new
-            alpha[act] = al
-    r[work] = rr
+            cond = (ssq_a <= ssqo_a) & (nit2 < 1000)
+            while cond.any():
+                fakt = np.where(cond, fakt * 2.0, fakt)
+                Rt = Rn + (vt[:, :3] * fakt[:, None]).T
+                d1t = d1a + vt[:, 3] * fakt
+                Et, st = _tangent_residuals(Rt, d1t, Pa, A2a, VSa, V4a)
+                Rn = np.where(cond, Rt, Rn)
+                d1a = np.where(cond, d1t, d1a)
+                ssqo_a = np.where(cond, ssq_a, ssqo_a)
+                ssq_a = np.where(cond, st, ssq_a)
+                nit2 += cond
+                cond = (ssq_a <= ssqo_a) & (nit2 < 1000)
+            Rn = Rn - (vt[:, :3] * fakt[:, None]).T
+            d1a = d1a - vt[:, 3] * fakt
+            Et, st = _tangent_residuals(Rn, d1a, Pa, A2a, VSa, V4a)
+            if full:
+                R, d1, E, ssq, ssqo, alpha = Rn, d1a, np.array(Et), st, st.copy(), al
+            else:
+                R[:, act] = Rn
+                d1[act] = d1a
+                E[:, act] = np.array(Et)
+                ssq[act] = st
+                ssqo[act] = st
+                alpha[act] = al
+    r[work] = R.T
     return r
 
 
@@ -1114,8 +1156,6 @@ def wrap_sphere(p1, p2, radius, quadrant="all", want_points=False) -> WrapSoluti
     second_a = c1_ | c3_
     r1 = np.where(first_a[:, None], r1a, r1b)
     r2 = np.where(second_a[:, None], r2a, r2b)
-    r11 = np.where(first_a[:, None], r1b, r1a)
-    r22 = np.where(second_a[:, None], r2b, r2a)
     code = np.full(m, WRAPPED)
     far = np.zeros(m, dtype=bool)
     keep = ~degenerate
@@ -1278,16 +1318,6 @@ def wrap_torus(p1, p2, inner_radius, outer_radius, quadrant="all", want_points=F
 # ---------------------------------------------------------------------------------------------
 # dispatch
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class WrapSurface:
-    """The geometry of one wrap object as :func:`wrap_segments` needs it."""
-
-    type: str
-    dimensions: dict
-    quadrant: str = "all"
-    extra: dict = field(default_factory=dict)
 
 
 def wrap_segments(wrap_type: str, dimensions: dict, p1, p2, quadrant="all", method="hybrid",
