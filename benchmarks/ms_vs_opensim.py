@@ -31,6 +31,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reference", default=str(REPO / "benchmarks" / "results" / "opensim_dm.npz"))
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "ms_vs_opensim.json"))
+    parser.add_argument("--with-passive", action="store_true", help="include passive fibre force")
     args = parser.parse_args(argv)
     reference = Path(args.reference)
     if not reference.is_file() or not (DM / "DM.osim").is_file():
@@ -43,6 +44,7 @@ def main(argv=None) -> int:
     from kneeflow.ms.muscle_model import RigidTendonMuscles
     from kneeflow.ms.osim import parse_force_set, parse_osim
     from kneeflow.ms.paths import moment_arms, muscle_tendon_lengths, spanning_mask
+    from kneeflow.ms.stage import activation_bounds
     from kneeflow.ms.static_optimization import solve_static_optimization
 
     ref = np.load(reference, allow_pickle=False)
@@ -79,9 +81,12 @@ def main(argv=None) -> int:
                              for r in reserve_records.values() if r.type == "CoordinateActuator"}
     reserves = np.array([reserve_by_coordinate.get(c, np.nan) for c in so_coords])
     rigid = RigidTendonMuscles([model.muscles[m] for m in muscles], opensim_millard_pennation_quirk=True)
-    gain, _passive = rigid.force_coefficients(lengths, velocities)
+    gain, passive = rigid.force_coefficients(lengths, velocities)
+    if not args.with_passive:
+        passive = np.zeros_like(gain)
     t0 = time.perf_counter()
-    so = solve_static_optimization(arms, gain, np.zeros_like(gain), tau, reserves)
+    so = solve_static_optimization(arms, gain, passive, tau, reserves,
+                                   activation_bounds=activation_bounds([model.muscles[m] for m in muscles]))
     t_so = time.perf_counter() - t0
 
     ours = so.muscle_forces
@@ -100,7 +105,8 @@ def main(argv=None) -> int:
     figures = {
         "model": "DM.osim (Fregly et al. 2012), trial DM_ngait_tmf_slow1",
         "settings": "OpenSim IK coordinates; knee secondary and pf_r locked at defaults; ligaments out; "
-                    "DM_reserve_actuators.xml; sum of squared activations and reserve controls; rigid tendon, "
+                    "DM_reserve_actuators.xml; activation bounds = the muscles' min/max_control; sum of squared "
+                    "activations and reserve controls; rigid tendon, "
                     "no passive force, OpenSim's pennation evaluation (as OpenSim's StaticOptimization)",
         "limits": LIMITS, "frames_compared": int(good.sum()), "so_coordinates": so_coords,
         "per_muscle": per_muscle,

@@ -151,7 +151,8 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
                                  np.array([m.optimal_fiber_length for m in model.muscles.values()]))
     log.info("static optimisation: %d frames (OSQP)", len(q))
     so = solve_static_optimization(arms, gain, passive, tau, reserve, reserve_weight=settings.reserve_weight,
-                                   volume_weighted=settings.volume_weighted, muscle_volumes=volumes)
+                                   volume_weighted=settings.volume_weighted, muscle_volumes=volumes,
+                                   activation_bounds=activation_bounds(model.muscles.values()))
     timings["so_s"] = time.perf_counter() - t0
 
     qc = {
@@ -170,6 +171,12 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
     }
     return MSResult(ik, dynamics, so, so_coords, names,
                     coupling.source if coupling is not None else "default", coupling, qc)
+
+
+def activation_bounds(muscles) -> np.ndarray:
+    """(m, 2) activation bounds from each muscle's ``min_control``/``max_control`` (OpenSim defaults 0, 1)."""
+    return np.array([[float(m.properties.get("min_control", 0.0)), float(m.properties.get("max_control", 1.0))]
+                     for m in muscles])
 
 
 def _residual_summary(dynamics) -> dict:
