@@ -52,3 +52,26 @@ def test_force_file_not_covering_the_trial_is_refused(dm_dir, tmp_path):
     assert run.returncode == 2
     assert "DM_ngait_tmf_slow1_grf.sto" in run.stderr and "time" in run.stderr
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_model_marker_absent_from_the_trial_is_named(dm_dir):
+    from kneeflow.errors import InputError
+    from kneeflow.ms.motion_io import read_trc
+    from kneeflow.ms.osim import parse_osim
+    from kneeflow.ms.stage import MSSettings, musculoskeletal_analysis
+
+    model = parse_osim(dm_dir / "DM.osim")
+    markers = read_trc(dm_dir / "motion" / "DM_ngait_tmf_slow1.trc")
+    kept = [n for n in markers.names if n != "R_Asis"]
+    with pytest.raises(InputError, match="R.Asis|R_Asis"):
+        musculoskeletal_analysis(model, markers.select(kept), None, MSSettings(time_range_s=(1.0, 1.1)))
+
+
+def test_unsupported_model_element_is_listed(dm_dir, tmp_path):
+    text = (dm_dir / "DM.osim").read_text()
+    text = text.replace("<objects>", "<objects><HuntCrossleyForce name=\"foot_floor\"></HuntCrossleyForce>", 1)
+    model = tmp_path / "DM_extra.osim"
+    model.write_text(text)
+    run = subprocess.run([str(KNEEFLOW), "osim", str(model)], capture_output=True, text=True)
+    assert run.returncode == 2 and "HuntCrossleyForce 'foot_floor'" in run.stderr
+    assert "--skip-unsupported" in run.stderr
