@@ -497,9 +497,15 @@ def so_frame_log(entries):
     """Per-frame performance, constraint violation, failures and timestamps from the log."""
     perf = re.compile(r"time\s*=\s*([-+0-9.eE]+)\s+Performance\s*=\s*([-+0-9.eEnaif]+)"
                       r"\s+Constraint violation\s*=\s*([-+0-9.eEnaif]+)")
-    fail = re.compile(r"could not find a solution at time\s*=\s*([-+0-9.eE]+)")
-    frames, failed, stamps, messages = [], [], [], []
+    fail = re.compile(r"could not find a solution at time\s*=\s*"
+                      r"([-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?)")
+    why = re.compile(r"Optimizer failed: (.*)")
+    frames, failed, stamps, messages, reasons = [], [], [], [], {}
+    last_reason = None
     for ts, lvl, msg in entries:
+        w = why.search(msg)
+        if w:
+            last_reason = w.group(1).strip()
         m = perf.search(msg)
         if m:
             frames.append((float(m.group(1)), float(m.group(2)), float(m.group(3))))
@@ -507,9 +513,13 @@ def so_frame_log(entries):
         f = fail.search(msg)
         if f:
             failed.append(float(f.group(1)))
-        if lvl in ("warning", "error", "critical") and not msg.startswith("Couldn't find file"):
+            key = last_reason or "unknown"
+            reasons[key] = reasons.get(key, 0) + 1
+            last_reason = None
+        if (lvl in ("warning", "error", "critical") and not msg.startswith("Couldn't find file")
+                and not msg.startswith("Coordinate.setValue:")):
             messages.append(msg.strip()[:300])
-    return frames, failed, stamps, messages
+    return frames, failed, stamps, messages, reasons
 
 
 # ----------------------------------------------------------------------------- main
@@ -554,6 +564,7 @@ def main(argv=None):
         "failures": [],
     }
     arrays: dict[str, np.ndarray] = {}
+    load = {"start": os.getloadavg()[0]}
 
     # ---- model copies
     src_tree = ET.parse(cfg["osim"]).getroot().find("Model")
@@ -572,8 +583,8 @@ def main(argv=None):
     fs = probe.getForceSet()
     force_types: dict[str, int] = {}
     for i in range(fs.getSize()):
-        cn = fs.get(i).getConcreteClassName()
-        force_types[cn] = force_types.get(cn, 0) + 1
+        cls = fs.get(i).getConcreteClassName()
+        force_types[cls] = force_types.get(cls, 0) + 1
     log.stop()
     summary["model_edits"] = {
         "all_copies": f"removed OpenSim-JAM elements {list(JAM_ELEMENTS)}: "
@@ -619,7 +630,8 @@ def main(argv=None):
     if ref.exists():
         frames = json.loads(ref.read_text()).get("frames", {})
         lookup = dict(zip(dp["body_names"], dp["body_T"]))
-        lookup.update({n.split("/")[-1]: T for n, T in zip(dp["frame_names"], dp["frame_T"])})
+        lookup.update({f"/bodyset/{n}": T for n, T in zip(dp["body_names"], dp["body_T"])})
+        lookup.update(dict(zip(dp["frame_names"], dp["frame_T"])))
         diffs = {k: float(np.abs(np.array(v) - lookup[k]).max())
                  for k, v in frames.items() if k in lookup}
         summary["default_pose"]["max_abs_diff_vs_default_pose_json"] = diffs
@@ -642,6 +654,15 @@ def main(argv=None):
     excluded = [n for n, a in zip(in_both, absent) if a]
     keep = [i for i, a in enumerate(absent) if not a]
     xyz = xyz[:, keep]
+    # Time column: DM's is rounded to the millisecond (steps alternate 8 and 9 ms at 120 Hz).
+    # OpenSim's low-pass (ID, AnalyzeTool) resamples non-uniform data at the SMALLEST step,
+    # which would put ID/SO on a 125 Hz grid unlike IK; so the copy gets the nominal grid
+    # t0 + i/DataRate when that moves no sample by more than 1 ms.
+    nominal = trc_t[0] + np.arange(len(trc_t)) / rate
+    time_shift = float(np.abs(nominal - trc_t).max())
+    time_regularised = bool(np.ptp(np.diff(trc_t)) > 1e-9 and time_shift <= 1e-3)
+    if time_regularised:
+        trc_t = nominal
     trc_clean = workdir / "markers_clean.trc"
     write_trc(trc_clean, used, trc_t, xyz, rate)
     gaps = {n: int(np.isnan(xyz[:, j]).any(axis=1).sum()) for j, n in enumerate(used)
@@ -679,6 +700,7 @@ def main(argv=None):
     # ---- b. inverse kinematics
     weights = {n: 1.0 for n in used}
     t0, t1 = float(trc_t[0]), float(trc_t[-1])
+    load["ik"] = os.getloadavg()[0]
     lp = log.start("ik")
     try:
         t_ik = run_ik(model_ik, trc_clean, used, workdir, t0, t1)
@@ -691,7 +713,10 @@ def main(argv=None):
     loc_t, loc_labels, loc_data = read_sto(workdir / "ik_ik_model_marker_locations.sto")
     model_loc = np.stack([select_columns(loc_labels, loc_data, [f"{n}_t{a}" for a in "xyz"])
                           for n in used], axis=1)  # frames x markers x 3, model units (m)
-    fi = np.searchsorted(trc_t, ik_t - 1e-9)
+    fi = np.clip(np.searchsorted(trc_t, ik_t), 1, len(trc_t) - 1)
+    fi = np.where(np.abs(trc_t[fi - 1] - ik_t) <= np.abs(trc_t[fi] - ik_t), fi - 1, fi)
+    if np.abs(trc_t[fi] - ik_t).max() > 0.25 / rate:
+        raise RuntimeError("IK output times do not match the marker frames")
     exp_loc = xyz[fi] / 1000.0
     marker_err = np.linalg.norm(model_loc - exp_loc, axis=2)  # NaN where the marker is missing
     arrays.update(
@@ -719,6 +744,11 @@ def main(argv=None):
         "missing_marker_handling": "exact (0,0,0) entries and non-numeric entries ('-nan(ind)') "
                                    "set to NaN in a cleaned copy of the TRC, which OpenSim skips",
         "trc_markers_not_in_model": [n for n in trc_names if n not in model_markers],
+        "trc_time_regularised": time_regularised,
+        "trc_time_regularised_note": "time column replaced by t0 + i/DataRate in the cleaned "
+                                     "copy (the file's times are rounded to 1 ms); largest "
+                                     f"change {time_shift * 1e3:.3f} ms" if time_regularised
+                                     else "time column used as is",
         "locked_coordinates": lock,
         "locked_coordinates_note": "LOCKED at their defaults (not solved by IK); max deviation "
                                    f"from default in the IK output {locked_ok:.3g}",
@@ -736,14 +766,17 @@ def main(argv=None):
     }
 
     # ---- c. inverse dynamics
-    id_t0 = max(float(ik_t[0]), float(grf_t[0]))
-    id_t1 = min(float(ik_t[-1]), float(grf_t[-1]))
+    # ID/SO over the IK frames that lie inside the GRF data (no extrapolated loads).
+    inside = ik_t[(ik_t >= grf_t[0] - 1e-9) & (ik_t <= grf_t[-1] + 1e-9)]
+    id_t0, id_t1 = float(inside[0]), float(inside[-1])
+    load["id"] = os.getloadavg()[0]
     lp = log.start("id")
     try:
         t_id = run_id(model_so, workdir / "ik.mot", ext_loads, workdir, id_t0, id_t1)
     finally:
         log.stop()
     id_time, id_labels, id_data = read_sto(workdir / "id.sto")
+    id_offset = float(np.abs(id_time[:, None] - ik_t[None, :]).min(axis=1).max())
     id_coord = []
     for lab in id_labels:
         c = re.sub(r"_(moment|force)$", "", lab)
@@ -757,6 +790,12 @@ def main(argv=None):
     )
     summary["id"] = {
         "tool": "InverseDynamicsTool", "time_range": [id_t0, id_t1],
+        "time_range_note": "the IK frames inside the GRF data's time range",
+        "same_frames_as_ik": bool(len(id_time) == len(inside) and id_offset < 0.01 / rate),
+        "max_time_offset_vs_ik_frames_s": id_offset,
+        "time_offset_note": "ik.mot stores times to 1e-8 s, so OpenSim's low-pass sees a "
+                            "not quite uniform grid and resamples it; the ID/SO frames are the "
+                            "IK frames to within max_time_offset_vs_ik_frames_s",
         "n_frames": int(len(id_time)),
         "coordinates_file": "ik.mot (this script's IK result)",
         "lowpass_cutoff_frequency_for_coordinates_hz": LOWPASS_HZ,
@@ -774,6 +813,7 @@ def main(argv=None):
     }
 
     # ---- d. muscle-tendon lengths and moment arms
+    load["muscle_geometry"] = os.getloadavg()[0]
     lp = log.start("muscle_geometry")
     try:
         mg = muscle_geometry(model_ik, ik_t, ik_q, cn, set(lock))
@@ -833,6 +873,7 @@ def main(argv=None):
     if not args.skip_so:
         so_t0 = id_t0 if args.so_start is None else max(id_t0, args.so_start)
         so_t1 = id_t1 if args.so_end is None else min(id_t1, args.so_end)
+        load["so"] = os.getloadavg()[0]
         lp = log.start("so")
         err = None
         try:
@@ -843,7 +884,7 @@ def main(argv=None):
             summary["failures"].append(f"static optimisation raised {err}")
         finally:
             log.stop()
-        frames, failed, stamps, messages = so_frame_log(parse_log(lp))
+        frames, failed, stamps, messages, reasons = so_frame_log(parse_log(lp))
         so_summary = {
             "tool": "AnalyzeTool + StaticOptimization",
             "time_range": [so_t0, so_t1],
@@ -902,6 +943,16 @@ def main(argv=None):
                 "n_frames": int(len(so_time)),
                 "n_frames_failed": int(fail_mask.sum()),
                 "failed_times": [float(t) for t in so_time[fail_mask]],
+                "failure_reasons": reasons,
+                "n_failed_frames_with_foot_contact": int(sum(
+                    any(a <= t <= b for iv in contact.values() for a, b in iv)
+                    for t in so_time[fail_mask])),
+                "n_failed_frames_without_foot_contact": int(sum(
+                    not any(a <= t <= b for iv in contact.values() for a, b in iv)
+                    for t in so_time[fail_mask])),
+                "failure_note": "OpenSim prints 'could not find a solution' when Ipopt stops "
+                                "(e.g. maximum iterations); it still records that frame's last "
+                                "iterate, flagged in so_failed",
                 "constraint_violation": {"median": float(np.nanmedian(viol)) if frames else None,
                                          "max": float(np.nanmax(viol)) if frames else None},
                 "peak_muscle_forces_N": {mn[i]: float(peak[i]) for i in porder},
@@ -922,6 +973,8 @@ def main(argv=None):
                                               "tool's set-up (model load, filtering, splines) "
                                               "that per_frame_ms_mean includes",
                 "log_warnings": messages[:20], "n_log_warnings": len(messages),
+                "log_warnings_note": "'Coordinate.setValue: coordinate X is locked' warnings "
+                                     "(AnalyzeTool setting locked coordinates) are not listed",
                 "keys": ["so_time", "so_forces (frames x muscle_names, N)",
                          "so_activations (frames x muscle_names)", "so_reserve_names",
                          "so_reserve_forces", "so_reserve_controls", "so_performance",
@@ -942,7 +995,9 @@ def main(argv=None):
         "so_per_frame_ms": summary.get("so", {}).get("per_frame_ms_mean"),
         "total_script": time.perf_counter() - t_start,
         "note": f"wall clock on this machine ({os.cpu_count()} cores; OpenSim tools run "
-                "single-threaded)",
+                "single-threaded); other jobs on the machine slow them down, see "
+                "load_average_1min",
+        "load_average_1min": {**load, "end": os.getloadavg()[0]},
     }
     timing_keys = ["ik", "id", "muscle_geometry", "so", "total_script"]
     arrays["timing_names"] = np.array(timing_keys)
