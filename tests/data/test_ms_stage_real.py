@@ -31,7 +31,7 @@ def dm_gait(dm_dir, tmp_path_factory):
 
 def test_outputs_written(dm_gait):
     for name in ("ik.csv", "ik.mot", "id.csv", "id.sto", "muscle_forces.csv", "activations.csv",
-                 "secondary_coordinates.csv", "qc.json"):
+                 "joint_reactions.csv", "secondary_coordinates.csv", "qc.json"):
         assert (dm_gait / name).is_file(), name
 
 
@@ -75,3 +75,11 @@ def test_unsupported_model_element_is_listed(dm_dir, tmp_path):
     run = subprocess.run([str(KNEEFLOW), "osim", str(model)], capture_output=True, text=True)
     assert run.returncode == 2 and "HuntCrossleyForce 'foot_floor'" in run.stderr
     assert "--skip-unsupported" in run.stderr
+
+
+def test_tibiofemoral_reaction_in_a_physiological_range(dm_gait):
+    """Musculoskeletal knee contact estimates in gait are 2-4 body weights (e.g. Fregly et al. 2012)."""
+    qc = json.loads((dm_gait / "qc.json").read_text())
+    assert 1.5 < qc["tibiofemoral_reaction"]["peak_total_body_weights"] < 5.0
+    reactions = pd.read_csv(dm_gait / "joint_reactions.csv")
+    assert (reactions["tf_compressive_N"].max() > 0) and reactions.notna().all().all()

@@ -184,3 +184,112 @@ def tibiofemoral_reaction(muscle_forces, lines_of_action, intersegmental_force,
                                 shear=shear, total=np.linalg.norm(J, axis=1), medial=medial,
                                 lateral=lateral, frontal_moment=M_fr, unbalanced_moment=unbalanced,
                                 liftoff=liftoff, long_axis=e_long, ml_axis=e_ml, ap_axis=e_ap)
+
+
+def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, loads=None, *,
+                             knee_joint: str = "knee_r", flexion: str = "knee_flex_r",
+                             adduction: str = "knee_add_r", adduction_moment=None,
+                             tendon_to_quadriceps=None, gravity=(0.0, -9.80665, 0.0), source=None
+                             ) -> TibiofemoralReaction:
+    """Tibiofemoral reaction of a right knee from a model, its motion and its muscle forces.
+
+    - Net intersegmental force on the tibia: Newton's law for the tibia and every body distal
+      to it, sum m (a_com - g) minus the external loads on them (a_com by differentiating the
+      centre-of-mass trajectories twice); frontal-plane moment: ``adduction_moment`` (the
+      inverse-dynamics generalised force of ``adduction``), about the tibia's anterior axis.
+    - Muscles crossing the knee (spanning ``flexion``) pull on the tibia along the segment from
+      their last point on a distal body to the adjacent proximal point (straight segment,
+      wrapping not applied to the direction). Muscles inserting on the patella act through the
+      patellar tendon (ligaments between patella and tibia, resultant line): tendon force =
+      ``tendon_to_quadriceps(flexion)`` x their force (from the patellofemoral coupling's
+      three-force equilibrium; 1.0 when not given).
+    - Medial/lateral split at +-20 mm along the tibia's mediolateral axis (Winby et al. 2009).
+    """
+    from .kinematics import body_transforms, path_point_positions
+    from .paths import spanning_mask
+
+    q = np.asarray(q, dtype=float)
+    time_s = np.asarray(time_s, dtype=float)
+    n = len(time_s)
+    joint = model.joints[knee_joint]
+    tibia = joint.child_body
+    children: dict[str, list[str]] = {}
+    for j in model.joints.values():
+        if not j.reversed:
+            children.setdefault(j.parent_body, []).append(j.child_body)
+    distal, stack = set(), [tibia]
+    while stack:
+        body = stack.pop()
+        if body not in distal:
+            distal.add(body)
+            stack.extend(children.get(body, []))
+    poses = body_transforms(model, q)
+    g = np.asarray(gravity, dtype=float)
+    force_ground = np.zeros((n, 3))
+    for body in distal:
+        b = model.bodies[body]
+        if b.mass <= 0:
+            continue
+        com = np.einsum("nij,j->ni", poses[body][:, :3, :3], np.asarray(b.mass_center, float)) + poses[body][:, :3, 3]
+        acc = np.gradient(np.gradient(com, time_s, axis=0), time_s, axis=0)
+        force_ground += b.mass * (acc - g)
+    for load in loads or []:
+        if load.body in distal:
+            values = np.asarray(load.force, float)
+            if load.time_s is not None:
+                values = np.stack([np.interp(time_s, load.time_s, values[:, k]) for k in range(3)], axis=1)
+            force_ground -= values
+    R_tibia = poses[tibia][:, :3, :3]
+    to_tibia = lambda v: np.einsum("nji,nj->ni", R_tibia, v)  # noqa: E731 (R^T v per frame)
+    knee_centre_ground = np.einsum("nij,j->ni", R_tibia, joint.child_offset[:3, 3]) + poses[tibia][:, :3, 3]
+
+    names = list(muscle_names)
+    crosses = spanning_mask(model, [model.muscles[m].path for m in names], [flexion])[:, 0]
+    tendon = [lig for lig in model.ligaments.values()
+              if {p.body for p in lig.path.points} >= {"patella_r", tibia}
+              and {p.body for p in lig.path.points} <= {"patella_r", tibia}]
+    units = np.zeros((n, len(names), 3))
+    points = np.zeros((n, len(names), 3))
+    forces = np.nan_to_num(np.asarray(muscle_forces, dtype=float))
+    flex = q[:, model.coordinate_names.index(flexion)]
+    ratio = np.ones(n) if tendon_to_quadriceps is None else np.asarray(tendon_to_quadriceps(flex), float)
+    tendon_line = None
+    if tendon:
+        tib_pts, pat_pts = [], []
+        for lig in tendon:
+            pts, _ = path_point_positions(model, lig.path, q)
+            bodies = [p.body for p in lig.path.points]
+            tib_pts.append(pts[:, bodies.index(tibia)])
+            pat_pts.append(pts[:, bodies.index("patella_r")])
+        tibial = np.mean(tib_pts, axis=0)
+        tendon_line = (tibial, np.mean(pat_pts, axis=0) - tibial)
+    for k, name in enumerate(names):
+        if not crosses[k]:
+            continue
+        path = model.muscles[name].path
+        pts, active = path_point_positions(model, path, q)
+        bodies = [p.body for p in path.points]
+        if "patella_r" in bodies and tendon_line is not None:
+            start, direction = tendon_line
+            forces[:, k] *= ratio
+        else:
+            distal_idx = [i for i, b in enumerate(bodies) if b in distal]
+            if not distal_idx:
+                crosses[k] = False
+                continue
+            first, last = distal_idx[0], distal_idx[-1]
+            neighbour = first - 1 if first > 0 and bodies[first - 1] not in distal else last + 1
+            if neighbour >= len(bodies):
+                crosses[k] = False
+                continue
+            anchor = first if neighbour == first - 1 else last
+            start, direction = pts[:, anchor], pts[:, neighbour] - pts[:, anchor]
+        units[:, k] = to_tibia(direction / np.linalg.norm(direction, axis=1, keepdims=True))
+        points[:, k] = to_tibia(start - knee_centre_ground)
+    units[:, ~crosses] = np.array([0.0, 1.0, 0.0])
+    moment = None
+    if adduction_moment is not None:
+        moment = np.zeros((n, 3))
+        moment[:, 0] = np.asarray(adduction_moment, dtype=float)
+    return tibiofemoral_reaction(forces, units, to_tibia(force_ground), moment, muscle_points=points,
+                                 crosses_knee=crosses, source=source)

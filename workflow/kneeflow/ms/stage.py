@@ -76,6 +76,7 @@ class MSResult:
     coupling_source: str
     coupling: object | None
     qc: dict
+    reaction: object | None = None
 
 
 def default_so_coordinates(model, coupled: set[str]) -> list[str]:
@@ -155,6 +156,21 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
                                    activation_bounds=activation_bounds(model.muscles.values()))
     timings["so_s"] = time.perf_counter() - t0
 
+    reaction = None
+    if "knee_r" in model.joints and "knee_flex_r" in model.coordinates:
+        from .joint_reactions import knee_reaction_from_model
+
+        t0 = time.perf_counter()
+        ratio = None
+        if coupling is not None and "tendon_to_quadriceps_force" in coupling.diagnostics:
+            grid = coupling.flexion
+            values = np.asarray(coupling.diagnostics["tendon_to_quadriceps_force"], dtype=float)
+            ratio = lambda flex: np.interp(flex, grid, values)  # noqa: E731
+        adduction = dynamics.column("knee_add_r") if "knee_add_r" in dynamics.coordinate_names else None
+        reaction = knee_reaction_from_model(model, dynamics.time_s, q, so.muscle_forces, names, loads,
+                                            adduction_moment=adduction, tendon_to_quadriceps=ratio)
+        timings["joint_reactions_s"] = time.perf_counter() - t0
+
     qc = {
         "ik": ik.summary(settings.far_marker_threshold_m),
         "far_markers": ik.flag_far_markers(settings.far_marker_threshold_m),
@@ -169,8 +185,16 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
         "ligaments_in_dynamics": "none: ligaments and springs on the secondary coordinates belong to the knee model",
         "timings_s": timings,
     }
+    if reaction is not None:
+        body_weight = 9.80665 * sum(b.mass for b in model.bodies.values())
+        qc["tibiofemoral_reaction"] = {
+            "method": "muscle forces + net intersegmental force (Newton's law of the distal bodies), "
+                      "medial/lateral split at +-20 mm (Winby et al. 2009); quadriceps through the "
+                      "patellar tendon", "peak_total_N": float(np.nanmax(reaction.total)),
+            "peak_total_body_weights": float(np.nanmax(reaction.total) / body_weight),
+            "frames_with_liftoff": int(np.count_nonzero(reaction.liftoff))}
     return MSResult(ik, dynamics, so, so_coords, names,
-                    coupling.source if coupling is not None else "default", coupling, qc)
+                    coupling.source if coupling is not None else "default", coupling, qc, reaction)
 
 
 def activation_bounds(muscles) -> np.ndarray:
@@ -259,6 +283,13 @@ def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path
                    units={m: "" for m in result.muscle_names})
         if coupling is not None:
             coupling.to_csv(tmp / "secondary_coordinates.csv")
+        if result.reaction is not None:
+            r = result.reaction
+            columns = ["tf_total", "tf_compressive", "tf_medial", "tf_lateral", "tf_x_tibia", "tf_y_tibia",
+                       "tf_z_tibia"]
+            values = np.column_stack([r.total, r.compressive, r.medial, r.lateral, r.contact_force])
+            _write_csv(tmp / "joint_reactions.csv", result.id.time_s, columns, values,
+                       units={c: "N" for c in columns})
         write_json(tmp / "qc.json", {**result.qc, "provenance": prov})
     return result.qc
 
