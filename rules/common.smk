@@ -49,7 +49,7 @@ def segment_inputs(wildcards):
     return files
 
 
-MS_OUTPUTS = ["ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "qc.json"]
+MS_OUTPUTS = ["ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint_reactions.csv", "qc.json"]
 
 
 def ms_inputs(wildcards):

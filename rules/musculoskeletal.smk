@@ -9,6 +9,7 @@ rule musculoskeletal:
         id="results/{subject}/ms/{trial}/id.csv",
         forces="results/{subject}/ms/{trial}/muscle_forces.csv",
         activations="results/{subject}/ms/{trial}/activations.csv",
+        reactions="results/{subject}/ms/{trial}/joint_reactions.csv",
         qc=report("results/{subject}/ms/{trial}/qc.json", category="Musculoskeletal",
                   caption="../workflow/report/ms_qc.rst"),
     params:
