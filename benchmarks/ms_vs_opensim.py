@@ -23,18 +23,31 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-DM = REPO.parent / "shared" / "data" / "grand_challenge_DM"
+DATA = REPO.parent / "shared" / "data"
+MODELS = {
+    "dm": {"folder": DATA / "grand_challenge_DM", "osim": "DM.osim", "reserves": "DM_reserve_actuators.xml",
+           "grf": "motion/DM_ngait_tmf_slow1_grf.sto", "loads": "motion/DM_ngait_tmf_slow1_external_loads.xml",
+           "trial": "DM_ngait_tmf_slow1"},
+    "lenhart": {"folder": DATA / "lenhart2015", "osim": "lenhart2015.osim",
+                "reserves": "lenhart2015_reserve_actuators.xml", "grf": "motion/overground_17_grf.mot",
+                "loads": "motion/overground_17_ext_loads.xml", "trial": "overground_17"},
+}
 LIMITS = {"force_rms_percent_of_peak": 5.0, "r_ten_largest": 0.98, "speedup_per_frame": 30.0}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference", default=str(REPO / "benchmarks" / "results" / "opensim_dm.npz"))
-    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "ms_vs_opensim.json"))
+    parser.add_argument("--model", choices=sorted(MODELS), default="dm")
+    parser.add_argument("--reference", help="OpenSim npz (default benchmarks/results/opensim_<model>.npz)")
+    parser.add_argument("--out", help="JSON (default benchmarks/results/ms_vs_opensim[_<model>].json)")
     parser.add_argument("--with-passive", action="store_true", help="include passive fibre force")
     args = parser.parse_args(argv)
-    reference = Path(args.reference)
-    if not reference.is_file() or not (DM / "DM.osim").is_file():
+    spec = MODELS[args.model]
+    DM = spec["folder"]
+    reference = Path(args.reference or REPO / "benchmarks" / "results" / f"opensim_{args.model}.npz")
+    args.out = args.out or str(REPO / "benchmarks" / "results" /
+                               ("ms_vs_opensim.json" if args.model == "dm" else f"ms_vs_opensim_{args.model}.json"))
+    if not reference.is_file() or not (DM / spec["osim"]).is_file():
         print(f"ms_vs_opensim: {reference} or {DM} missing; run benchmarks/opensim_reference.py first",
               file=sys.stderr)
         return 0
@@ -49,15 +62,14 @@ def main(argv=None) -> int:
 
     ref = np.load(reference, allow_pickle=False)
     summary = json.loads(reference.with_suffix(".json").read_text())
-    model = parse_osim(DM / "DM.osim")
+    model = parse_osim(DM / spec["osim"])
     names = [str(n) for n in ref["coordinate_names"]]
     q_ik = ref["ik_q"]
     t_ik = ref["ik_time"]
     so_time = ref["so_time"]
     locked = set(str(n) for n in ref["locked_coordinate_names"])
-    motion = DM / "motion"
-    storage = read_storage(motion / "DM_ngait_tmf_slow1_grf.sto")
-    forces, _ = read_external_loads(motion / "DM_ngait_tmf_slow1_external_loads.xml", set(model.bodies))
+    storage = read_storage(DM / spec["grf"])
+    forces, _ = read_external_loads(DM / spec["loads"], set(model.bodies))
     loads = loads_from_external_loads(storage, forces, model)
 
     t0 = time.perf_counter()
@@ -76,7 +88,7 @@ def main(argv=None) -> int:
     arms, _ = moment_arms(model, q, muscle_names=muscles, coordinate_names=so_coords)
     t_geometry = time.perf_counter() - t0
     tau = np.stack([dynamics.column(c) for c in so_coords], axis=1)
-    reserve_records = parse_force_set(DM / "DM_reserve_actuators.xml", model)
+    reserve_records = parse_force_set(DM / spec["reserves"], model)
     reserve_by_coordinate = {r.properties.get("coordinate"): float(r.properties.get("optimal_force", 1.0))
                              for r in reserve_records.values() if r.type == "CoordinateActuator"}
     reserves = np.array([reserve_by_coordinate.get(c, np.nan) for c in so_coords])
@@ -103,9 +115,9 @@ def main(argv=None) -> int:
     opensim_ms = float(summary["so"]["per_frame_ms_mean"])
     ours_ms = 1e3 * float(np.mean(so.solve_time))
     figures = {
-        "model": "DM.osim (Fregly et al. 2012), trial DM_ngait_tmf_slow1",
+        "model": f"{spec['osim']}, trial {spec['trial']}",
         "settings": "OpenSim IK coordinates; knee secondary and pf_r locked at defaults; ligaments out; "
-                    "DM_reserve_actuators.xml; activation bounds = the muscles' min/max_control; sum of squared "
+                    f"{spec['reserves']}; activation bounds = the muscles' min/max_control; sum of squared "
                     "activations and reserve controls; rigid tendon, "
                     "no passive force, OpenSim's pennation evaluation (as OpenSim's StaticOptimization)",
         "limits": LIMITS, "frames_compared": int(good.sum()), "so_coordinates": so_coords,
