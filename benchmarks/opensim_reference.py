@@ -915,7 +915,6 @@ def main(argv=None):
             mn = mg["muscle_names"]
             reserve_labels = [l for l in alab if l not in mn]  # actuators other than muscles
             so_time = ft
-            frame_time = np.array([f[0] for f in frames]) if frames else np.array([])
             perf = np.full(len(so_time), np.nan)
             viol = np.full(len(so_time), np.nan)
             for tt, p, v in frames:
