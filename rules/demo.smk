@@ -20,3 +20,22 @@ rule demo_subject:
         "../envs/segment.yaml"
     script:
         "../workflow/scripts/demo_subject.py"
+
+
+rule demo_trials:
+    output:
+        model="resources/demo/generic_lower_limb.osim",
+        trials=expand("resources/demo/trials/{name}",
+                      name=["static.trc", "knee_extension.trc", "lunge.trc", "lunge_grf.mot",
+                            "lunge_external_loads.xml"]),
+    params:
+        demo=config.get("demo", {}),
+    log:
+        "logs/demo/demo_trials.log",
+    benchmark:
+        "benchmarks/results/demo/demo_trials.tsv"
+    threads: 1
+    conda:
+        "../envs/musculoskeletal.yaml"
+    script:
+        "../workflow/scripts/demo_trials.py"

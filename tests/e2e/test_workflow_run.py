@@ -95,3 +95,22 @@ def test_user_label_map_round_trip(workdir, tmp_path):
     for name in ("femur", "tibia", "patella"):
         distance = qc["structures"][name]["surface_distance_to_reference"]
         assert distance["mean_mm"] <= 0.2 and distance["p95_mm"] <= 0.6, (name, distance)
+
+
+def test_demo_trials_through_the_musculoskeletal_stage(workdir):
+    """The demo's three trials run in the default workflow; IK within 2 deg RMS of the generator's truth."""
+    from kneeflow.ms.motion_io import read_storage
+
+    import pandas as pd
+
+    for trial in ("static", "knee_extension", "lunge"):
+        out = workdir / "results" / "demo" / "ms" / trial
+        for name in ("ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint_reactions.csv", "qc.json"):
+            assert (out / name).is_file(), (trial, name)
+        ik = pd.read_csv(out / "ik.csv")
+        truth = read_storage(workdir / "resources" / "demo" / "trials" / "truth" / f"{trial}_coordinates.sto")
+        for coordinate in ("knee_flex_r", "hip_flex_r", "ankle_flex_r"):
+            column = next(c for c in ik.columns if c.startswith(coordinate + "_"))
+            n = min(len(ik), len(truth.time_s))
+            error = ik[column].to_numpy()[:n] - truth.values[:n, truth.columns.index(coordinate)]
+            assert np.degrees(np.sqrt(np.mean(error ** 2))) <= 2.0, (trial, coordinate)
