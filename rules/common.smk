@@ -55,8 +55,8 @@ MS_OUTPUTS = ["ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint
 def ms_inputs(wildcards):
     """Files the musculoskeletal stage of one trial reads (optional ones only when given)."""
     row = TRIALS[(wildcards.subject, wildcards.trial)]
-    return {key: row[key] for key in ("model", "markers", "grf", "external_loads", "reserves", "secondary_table")
-            if key in row}
+    return {key: row[key] for key in ("model", "markers", "grf", "external_loads", "reserves", "secondary_table",
+                                      "static") if key in row}
 
 
 def all_targets():

@@ -30,6 +30,8 @@ rule demo_trials:
                             "lunge_external_loads.xml"]),
     params:
         demo=config.get("demo", {}),
+        mass_kg=SUBJECTS["demo"]["mass_kg"] if "demo" in SUBJECTS else 75.0,
+        height_m=SUBJECTS["demo"]["height_m"] if "demo" in SUBJECTS else 1.75,
     log:
         "logs/demo/demo_trials.log",
     benchmark:

@@ -16,6 +16,7 @@ rule musculoskeletal:
         ms=config.get("ms", {}),
         geometry=lambda wc: TRIALS[(wc.subject, wc.trial)].get("geometry"),
         out=lambda wc: f"results/{wc.subject}/ms/{wc.trial}",
+        mass_kg=lambda wc: subject(wc)["mass_kg"],
     log:
         "logs/{subject}/ms_{trial}.log",
     benchmark:

@@ -12,3 +12,4 @@ properties:
   reserves: {type: string, description: "reserve actuators (OpenSim ForceSet)"}
   secondary_table: {type: string, description: "knee secondary coordinates over flexion (CSV)"}
   geometry: {type: string, description: "folder of the model's contact meshes (derives the patellofemoral coupling)"}
+  static: {type: string, description: "static trial to scale the model from (the subject's mass is used)"}

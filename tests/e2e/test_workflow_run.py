@@ -114,3 +114,13 @@ def test_demo_trials_through_the_musculoskeletal_stage(workdir):
             n = min(len(ik), len(truth.time_s))
             error = ik[column].to_numpy()[:n] - truth.values[:n, truth.columns.index(coordinate)]
             assert np.degrees(np.sqrt(np.mean(error ** 2))) <= 2.0, (trial, coordinate)
+
+
+def test_demo_scaling_recovers_the_subject_size(workdir):
+    """The generic template (1.75 m) scaled from the demo's static trial: segment scale within 2 % of the truth."""
+    truth = json.loads((workdir / "resources" / "demo" / "trials" / "truth" / "segment_lengths.json").read_text())
+    qc = json.loads((workdir / "results" / "demo" / "ms" / "lunge" / "qc.json").read_text())
+    factors = qc["scaling"]["scale_factors"]
+    expected = truth["height_m"] / 1.75   # the generator scales the template uniformly by height
+    for body in ("femur_r", "tibia_r", "pelvis"):
+        assert abs(factors[body][1] / expected - 1.0) <= 0.02, (body, factors[body], expected)

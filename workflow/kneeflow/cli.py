@@ -86,7 +86,8 @@ def _cmd_ms(args) -> dict:
         section["time_range_s"] = list(args.time_range)
     qc = run_ms(args.model, args.markers, args.out, grf_path=args.grf, external_loads_path=args.external_loads,
                 reserves_path=args.reserves, secondary_table=args.secondary_table,
-                geometry_dir=args.geometry, config_section=section)
+                geometry_dir=args.geometry, config_section=section, static_path=args.static,
+                mass_kg=args.mass_kg)
     return {"ik": {k: qc["ik"][k] for k in ("n_frames",) if k in qc["ik"]},
             "far_markers": [m["marker"] for m in qc["far_markers"]],
             "frames_failed": len(qc["frames_failed"]), "timings_s": qc["timings_s"],
@@ -147,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--secondary-table", help="knee secondary coordinates over flexion (CSV)")
     ms.add_argument("--geometry", help="folder of the model's contact meshes (derives the patellofemoral coupling)")
     ms.add_argument("--time-range", type=float, nargs=2, metavar=("START_S", "END_S"))
+    ms.add_argument("--static", help="static trial (.trc/.c3d): scale the model from it first")
+    ms.add_argument("--mass-kg", type=float, help="subject mass for scaling (kg)")
     ms.add_argument("--skip-unsupported", action="store_true", help="skip model elements kneeflow cannot import")
     ms.add_argument("--out", required=True, help="output folder")
     ms.add_argument("--config", help="YAML config; its 'ms:' section is used")

@@ -8,7 +8,10 @@ from kneeflow.snakemake_support import run_rule
 
 def main():
     demo = snakemake.params.demo
-    generate_demo_trials(Path(snakemake.output.trials[0]).parent, seed=int(demo.get("seed", 0)))
+    # the trials are of a subject of the demo's size; the model is the generic template (1.75 m,
+    # 75 kg) that the musculoskeletal stage scales from the static trial
+    generate_demo_trials(Path(snakemake.output.trials[0]).parent, seed=int(demo.get("seed", 0)),
+                         mass_kg=float(snakemake.params.mass_kg), height_m=float(snakemake.params.height_m))
     write_osim(None, snakemake.output.model)
 
 

@@ -8,7 +8,8 @@ def main():
     run_ms(inputs.model, inputs.markers, snakemake.params.out, grf_path=inputs.get("grf"),
            external_loads_path=inputs.get("external_loads"), reserves_path=inputs.get("reserves"),
            secondary_table=inputs.get("secondary_table"), geometry_dir=snakemake.params.geometry,
-           config_section=dict(snakemake.params.ms))
+           config_section=dict(snakemake.params.ms), static_path=inputs.get("static"),
+           mass_kg=float(snakemake.params.mass_kg))
 
 
 run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)

@@ -221,7 +221,8 @@ def _load_markers(path):
 
 
 def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path=None, reserves_path=None,
-           secondary_table=None, geometry_dir=None, config_section: dict | None = None) -> dict:
+           secondary_table=None, geometry_dir=None, config_section: dict | None = None,
+           static_path=None, mass_kg: float | None = None) -> dict:
     """Run the stage on files and write ``out_dir/{ik,id,muscle_forces,activations}.csv``, ``qc.json``."""
     from .inverse_dynamics import loads_from_external_loads
     from .motion_io import check_time_coverage, read_external_loads, read_storage
@@ -231,6 +232,12 @@ def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path
 
     settings = MSSettings.from_config(config_section)
     model = parse_osim(model_path, skip_unsupported=settings.skip_unsupported)
+    scaling_report = None
+    if static_path:
+        from .scaling import scale_model
+
+        log.info("scaling the model from the static trial %s", static_path)
+        model, scaling_report = scale_model(model, _load_markers(static_path), mass_kg=mass_kg)
     markers = _load_markers(markers_path)
     markers, gap_report = fill_gaps(markers, settings.max_gap_s)
     if settings.marker_cutoff_hz:
@@ -262,10 +269,14 @@ def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path
         coupling = derive_patellofemoral_coupling(model, geometry_dir)
     result = musculoskeletal_analysis(model, markers, loads, settings, coupling, reserves)
     result.qc["gap_filling"] = gap_report
+    if scaling_report is not None:
+        result.qc["scaling"] = {"static_trial": str(static_path), "mass_kg": mass_kg,
+                                "scale_factors": scaling_report["scale_factors"],
+                                "marker_rms_after_m": scaling_report["rms_after_m"]}
 
     prov = provenance({"ms": config_section or {}}, {
         "model": model_path, "markers": markers_path, "grf": grf_path, "external_loads": external_loads_path,
-        "reserves": reserves_path, "secondary_table": secondary_table})
+        "reserves": reserves_path, "secondary_table": secondary_table, "static": static_path})
     from .motion_io import write_storage
 
     with staged_directory(out_dir) as tmp:
@@ -290,6 +301,10 @@ def run_ms(model_path, markers_path, out_dir, grf_path=None, external_loads_path
             values = np.column_stack([r.total, r.compressive, r.medial, r.lateral, r.contact_force])
             _write_csv(tmp / "joint_reactions.csv", result.id.time_s, columns, values,
                        units={c: "N" for c in columns})
+        if scaling_report is not None:
+            from .scaling import save_scaled_model
+
+            save_scaled_model(model, tmp / "scaled_model.json", report=scaling_report)
         write_json(tmp / "qc.json", {**result.qc, "provenance": prov})
     return result.qc
 
