@@ -21,7 +21,7 @@ def test_default_config_and_subjects_are_valid(repo, schemas):
     assert config["segment"]["image_units"] == "mm"
     subjects = load_subjects(repo / "config" / "subjects.tsv", schemas / "subjects.schema.yaml")
     assert subjects["demo"]["side"] == "right"
-    assert subjects["demo"]["height_m"] == pytest.approx(1.75)
+    assert subjects["demo"]["height_m"] == pytest.approx(1.80)
 
 
 def test_wrong_type_names_the_field(repo, schemas):
