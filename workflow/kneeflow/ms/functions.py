@@ -37,6 +37,7 @@ reports with every other unsupported element.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,7 +76,7 @@ def parse_numbers(text: str | None) -> np.ndarray:
     return np.array([float(tok) for tok in cleaned.split()], dtype=float)
 
 
-class Function:
+class Function(ABC):
     """Base class: ``evaluate(x, derivative)`` with derivative 0, 1 or 2, vectorised over ``x``."""
 
     type_name = "Function"
@@ -97,8 +98,9 @@ class Function:
     def value_and_derivatives(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.evaluate(x, 0), self.evaluate(x, 1), self.evaluate(x, 2)
 
-    def _eval(self, x: np.ndarray, derivative: int) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _eval(self, x: np.ndarray, derivative: int) -> np.ndarray:
+        """Value (derivative 0) or derivative 1/2 at the 1-D points ``x``; each function type defines it."""
 
 
 @dataclass(eq=False)
