@@ -65,7 +65,7 @@ from scipy.optimize import least_squares
 from ..errors import InputError
 from .functions import ROUNDOFF_ERROR as _ROUNDOFF
 from .functions import Constant, Function, LinearFunction, MultiplierFunction, SimmSpline
-from .kinematics import body_transforms
+from .kinematics import body_transforms, rigid_inverse
 from .motion_io import MarkerTrajectories, write_storage
 from .osim import Marker, OsimModel
 
@@ -300,8 +300,8 @@ class KinematicChain:
         self.j_reversed = np.array([jj[1].reversed for jj in joints], dtype=bool)
         self.PF = np.array([jj[1].parent_offset for jj in joints], dtype=float).reshape(nj, 4, 4)
         self.BM = np.array([jj[1].child_offset for jj in joints], dtype=float).reshape(nj, 4, 4)
-        self.PF_inv = np.array([_inv4(T) for T in self.PF]).reshape(nj, 4, 4)
-        self.BM_inv = np.array([_inv4(T) for T in self.BM]).reshape(nj, 4, 4)
+        self.PF_inv = np.array([rigid_inverse(T) for T in self.PF]).reshape(nj, 4, 4)
+        self.BM_inv = np.array([rigid_inverse(T) for T in self.BM]).reshape(nj, 4, 4)
         vec = np.zeros((nj, 6, 3))
         coord = np.full((nj, 6), nq, dtype=int)            # nq: the padding slot (value 0)
         slope = np.zeros((nj, 6))
@@ -487,14 +487,6 @@ class KinematicChain:
         G = g[:, None] * D[self.e_coord]                            # (E, n_free)
         J = (C.reshape(E, m * 3).T @ G).reshape(m, 3, self.n_free)
         return X, J
-
-
-def _inv4(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
 
 
 @dataclass

@@ -130,7 +130,8 @@ def joint_transform(joint: Joint, values: dict[str, np.ndarray], n: int) -> np.n
     return X
 
 
-def _inv(T: np.ndarray) -> np.ndarray:
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid 4x4 transforms (..., 4, 4): [R^T, -R^T p; 0, 1]."""
     out = np.zeros_like(T)
     R = T[..., :3, :3]
     Rt = np.swapaxes(R, -1, -2)
@@ -148,10 +149,10 @@ def _body_transforms_batch(model: OsimModel, values: dict[str, np.ndarray], n: i
         X_FM = joint_transform(joint, values, n)
         if not joint.reversed:
             poses[joint.child_body] = (poses[joint.parent_body] @ joint.parent_offset @ X_FM
-                                       @ _inv(joint.child_offset))
+                                       @ rigid_inverse(joint.child_offset))
         else:
-            poses[joint.parent_body] = (poses[joint.child_body] @ joint.child_offset @ _inv(X_FM)
-                                        @ _inv(joint.parent_offset))
+            poses[joint.parent_body] = (poses[joint.child_body] @ joint.child_offset @ rigid_inverse(X_FM)
+                                        @ rigid_inverse(joint.parent_offset))
     for body in model.bodies:
         poses.setdefault(body, eye.copy())      # orphan body: OpenSim's FreeJoint at zero
     return poses

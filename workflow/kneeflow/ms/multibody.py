@@ -56,7 +56,7 @@ import numpy as np
 
 from ..errors import InputError
 from .functions import Constant, Function
-from .kinematics import axis_rotation
+from .kinematics import axis_rotation, rigid_inverse
 from .osim import OsimModel
 
 __all__ = ["AxisDof", "LinkSpec", "Multibody", "build_multibody", "MASSLESS_KG", "MASSLESS_INERTIA"]
@@ -108,14 +108,6 @@ def _rotation(R) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
     return T
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
 
 
 def _rpy(R: np.ndarray) -> tuple[float, float, float]:
@@ -403,12 +395,12 @@ def _chain_elements(joint):
         elems.append(("fixed", joint.parent_offset))
         elems += [trans_elem(a, 1.0) for a in trans]
         elems += [rot_elem(a, 1.0) for a in rot]
-        elems.append(("fixed", _inv(joint.child_offset)))
+        elems.append(("fixed", rigid_inverse(joint.child_offset)))
     else:
         elems.append(("fixed", joint.child_offset))
         elems += [rot_elem(a, -1.0) for a in reversed(rot)]
         elems += [trans_elem(a, -1.0) for a in trans]
-        elems.append(("fixed", _inv(joint.parent_offset)))
+        elems.append(("fixed", rigid_inverse(joint.parent_offset)))
     return elems
 
 

@@ -67,7 +67,7 @@ import numpy as np
 from ..errors import InputError
 from .functions import LinearFunction, MultiplierFunction
 from .inverse_kinematics import match_marker_names, normalize_marker_name, solve_ik
-from .kinematics import body_transforms, marker_positions, path_point_positions
+from .kinematics import body_transforms, marker_positions, path_point_positions, rigid_inverse
 from .motion_io import MarkerTrajectories
 from .osim import OsimModel, offset_matrix, parse_marker_set, parse_osim
 
@@ -81,13 +81,6 @@ _FORMAT_VERSION = 1
 # ---------------------------------------------------------------------------------------------
 # geometry helpers
 # ---------------------------------------------------------------------------------------------
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
 
 def _local_factors(R: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Scale factors along the axes of a frame with rotation ``R`` (in the body): |S r_k|."""
@@ -171,7 +164,7 @@ def apply_scale_factors(model: OsimModel, factors: Mapping[str, object], mass_kg
     for path, fr in out.frames.items():
         fr.transform = new_T[path]
         if fr.parent is not None:
-            fr.offset = _inv(new_T[fr.parent]) @ new_T[path]
+            fr.offset = rigid_inverse(new_T[fr.parent]) @ new_T[path]
             fr.translation = fr.offset[:3, 3].copy()
     # joints: offsets and the translation functions that are not pure coordinates
     for name, j in out.joints.items():
@@ -193,7 +186,7 @@ def apply_scale_factors(model: OsimModel, factors: Mapping[str, object], mass_kg
     for name, mk in out.markers.items():
         s = sf(mk.body)
         mk.location_in_body = s * mk.location_in_body
-        mk.location = (_inv(out.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
+        mk.location = (rigid_inverse(out.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
 
     # path points of muscles and ligaments
     def scale_path(path):
@@ -301,7 +294,7 @@ def _apply_marker_offsets(model: OsimModel, offsets: Mapping[str, object]) -> No
         mk = model.markers[name]
         d = np.asarray(d, dtype=float).reshape(3)
         mk.location_in_body = mk.location_in_body + d
-        mk.location = (_inv(model.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
+        mk.location = (rigid_inverse(model.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
 
 
 def apply_scaling(model: OsimModel, parameters: Mapping) -> OsimModel:
@@ -524,7 +517,7 @@ def scale_model(model: OsimModel, static: MarkerTrajectories, frame_window=None,
                     clipped.add(n)
                 offsets[n] = new
                 mk.location_in_body = base_loc[n] + new
-                mk.location = (_inv(scaled.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
+                mk.location = (rigid_inverse(scaled.frames[mk.frame].transform) @ np.append(mk.location_in_body, 1.0))[:3]
             r_final = solve_ik(scaled, static_mean, **ik_kw)
     offsets = {n: v for n, v in offsets.items() if np.any(v != 0.0)}
 

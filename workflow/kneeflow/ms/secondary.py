@@ -78,7 +78,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .kinematics import _inv, body_transforms, coordinate_values, joint_transform, path_point_positions
+from .kinematics import (body_transforms, coordinate_values, joint_transform, path_point_positions,
+                         rigid_inverse)
 from .osim import OsimModel
 
 __all__ = ["SecondaryCoupling", "coupling_from_table", "derive_patellofemoral_coupling",
@@ -588,7 +589,7 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
     angles = np.concatenate([[flex0], flex_grid])             # index 0: the default flexion
     q_all = {flex_name: angles}
     poses = body_transforms(model, q_all)
-    inv_fem = _inv(poses[femur])
+    inv_fem = rigid_inverse(poses[femur])
     X_ft = inv_fem @ poses[tibia]                              # tibia in femur, per angle
     tib_c_f = np.einsum("nij,j->ni", X_ft[:, :3, :3], tib_c) + X_ft[:, :3, 3]
     tib_att_f = np.einsum("nij,kj->nki", X_ft[:, :3, :3], tib_att) + X_ft[:, :3, 3][:, None]
@@ -596,7 +597,7 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
     if quadriceps is None:
         quadriceps = [n for n, m in model.muscles.items() if any(p.body == patella for p in m.path.points)]
     _require(model, bool(quadriceps), "muscles", f"muscles inserting on {patella}", "none")
-    inv_pat = _inv(poses[patella])
+    inv_pat = rigid_inverse(poses[patella])
     quads: list[_Quadriceps] = []
     notes: list[str] = []
     for name in quadriceps:
@@ -642,7 +643,7 @@ def derive_patellofemoral_coupling(model: OsimModel, geometry_dir, side: str = "
         values = dict(fixed_values)
         for n, v in zip(solved, x):
             values[n] = np.array([v])
-        return pf.parent_offset @ joint_transform(pf, values, 1)[0] @ _inv(pf.child_offset)
+        return pf.parent_offset @ joint_transform(pf, values, 1)[0] @ rigid_inverse(pf.child_offset)
 
     def geometry(x, a, patch=None):
         X = patella_in_femur(x)
