@@ -13,7 +13,7 @@ import trimesh
 from kneeflow.ms.kinematics import body_transforms, frame_transform, path_point_positions
 from kneeflow.ms.osim import parse_osim
 from kneeflow.ms.secondary import SecondaryCoupling, derive_patellofemoral_coupling
-from kneeflow.segment.qc import SurfaceQuery
+from kneeflow.geometry import SurfaceQuery
 
 pytestmark = pytest.mark.realdata
 

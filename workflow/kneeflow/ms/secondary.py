@@ -36,7 +36,7 @@ Yamaguchi GT, Zajac FE (1989) J Biomech 22:1-10):
   2. *contact with the trochlea*: the soft minimum (log-sum-exp, temperature ``softmin_mm``) of
      the signed distances from the patellar contact-mesh vertices to the femoral contact surface
      equals its value at the default pose (or a given ``gap_m``). Signed distances are exact
-     point-to-triangle distances (:class:`~kneeflow.segment.qc.SurfaceQuery`), positive on the side
+     point-to-triangle distances (:class:`~kneeflow.geometry.SurfaceQuery`), positive on the side
      the femoral surface normals face (oriented so that the default-pose patella is outside);
   3. *three-force equilibrium*: the quadriceps resultant (unit force along the mean line of
      action of the quadriceps at their patellar insertions, weighted by maximum isometric force,
@@ -309,7 +309,7 @@ class _SignedSurface:
     """Signed distances of points to an (open) surface, exact point-to-triangle.
 
     Closest points among the triangles of the ``k`` nearest centroids (as
-    :class:`~kneeflow.segment.qc.SurfaceQuery`); the sign is that of the closest face's normal
+    :class:`~kneeflow.geometry.SurfaceQuery`); the sign is that of the closest face's normal
     (times ``orientation``), the outward normal the vertex normals interpolated at the closest
     point (continuous along the surface).
     A *patch* fixes the points and their candidate triangles at one pose so that the many
@@ -317,7 +317,7 @@ class _SignedSurface:
     """
 
     def __init__(self, mesh):
-        from ..segment.qc import SurfaceQuery
+        from ..geometry import SurfaceQuery
 
         self.query = SurfaceQuery(mesh)
         self.normals = np.asarray(self.query.mesh.face_normals)

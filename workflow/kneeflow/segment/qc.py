@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from ..geometry import SurfaceQuery
+
 
 def mesh_summary(mesh: trimesh.Trimesh) -> dict:
     """Face count, closed/manifold flags, volume (m^3) and area (m^2) of a mesh."""
@@ -24,61 +26,6 @@ def _points_on(mesh: trimesh.Trimesh, n_samples: int, seed: int) -> np.ndarray:
         extra, _ = trimesh.sample.sample_surface(mesh, n_samples - len(points), seed=seed)
         points = np.vstack([points, extra])
     return points
-
-
-def _with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float) -> trimesh.Trimesh:
-    """The same surface with no edge longer than ``max_edge_m`` (CAD-like slivers subdivided)."""
-    if mesh.edges_unique_length.max() <= max_edge_m:
-        return mesh
-    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m)
-    return trimesh.Trimesh(vertices, faces, process=False)
-
-
-class SurfaceQuery:
-    """Exact unsigned point-to-surface distances (m) to one mesh, prepared once for many queries.
-
-    Exact point-to-triangle distances (trimesh) over the ``candidates`` triangles whose
-    centroids are nearest the point (a KD-tree), after subdividing long edges to at most
-    ``max_edge_m`` so that the closest triangle is always among them (slivers of CAD or
-    convex-hull meshes would defeat a centroid search); memory stays bounded.
-    """
-
-    def __init__(self, mesh: trimesh.Trimesh, candidates: int = 12, max_edge_m: float = 1.5e-3):
-        from scipy.spatial import cKDTree
-
-        self.mesh = _with_short_edges(mesh, max_edge_m)
-        self.triangles = self.mesh.triangles
-        self.tree = cKDTree(self.mesh.triangles_center)
-        self.k = min(candidates, len(self.mesh.faces))
-        self.max_edge_m = float(self.mesh.edges_unique_length.max())
-
-    def within(self, points: np.ndarray, radius_m: float) -> np.ndarray:
-        """Boolean mask of the points closer than ``radius_m`` to the surface.
-
-        A point whose nearest triangle centroid is beyond ``radius_m`` plus the longest edge
-        is certainly farther (a centroid lies within one edge length of every point of its
-        triangle), so only the others need exact distances.
-        """
-        points = np.asarray(points, dtype=float)
-        centroid_distance, _ = self.tree.query(points, k=1, distance_upper_bound=radius_m + self.max_edge_m)
-        near = np.isfinite(centroid_distance)
-        result = np.zeros(len(points), bool)
-        if near.any():
-            result[near] = self.distance(points[near]) < radius_m
-        return result
-
-    def distance(self, points: np.ndarray, chunk: int = 50000) -> np.ndarray:
-        points = np.asarray(points, dtype=float)
-        out = np.empty(len(points))
-        for start in range(0, len(points), chunk):
-            block = points[start:start + chunk]
-            _, index = self.tree.query(block, k=self.k)
-            index = index.reshape(len(block), self.k)
-            repeated = np.repeat(block, self.k, axis=0)
-            nearest = trimesh.triangles.closest_point(self.triangles[index.ravel()], repeated)
-            distance = np.linalg.norm(nearest - repeated, axis=1).reshape(len(block), self.k)
-            out[start:start + chunk] = distance.min(axis=1)
-        return out
 
 
 def point_to_surface_distance(points: np.ndarray, mesh) -> np.ndarray:

@@ -1,0 +1,214 @@
+"""Shared surface geometry: exact point-to-surface distances (unsigned and signed) to triangle meshes.
+
+Used by the segmentation QC (surface distances), the musculoskeletal stage (patella on the
+trochlea) and the knee model (signed distance fields for contact). Plain trimesh/numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+
+def closest_point_on_triangles(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Closest point (n, 3) of each triangle (n, 3, 3) to each point (n, 3), exact.
+
+    Ericson, Real-Time Collision Detection (2005), section 5.1.5 (Voronoi regions of the
+    vertices, edges and face), vectorised.
+    """
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    ab, ac, ap = b - a, c - a, points - a
+    dot = lambda u, v: np.einsum("ij,ij->i", u, v)  # noqa: E731
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    bp = points - b
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    cp = points - c
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        denom = 1.0 / (va + vb + vc)
+        v = vb * denom
+        w = vc * denom
+        out = a + ab * v[:, None] + ac * w[:, None]                       # inside the face
+        # edges (assigned from the least to the most specific region)
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = a[m] + t_ab[m, None] * ab[m]
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = a[m] + t_ac[m, None] * ac[m]
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        out[m] = b[m] + t_bc[m, None] * (c[m] - b[m])
+    # vertices
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    bad = ~np.isfinite(out).all(axis=1)          # degenerate triangles: nearest vertex
+    if bad.any():
+        cand = triangles[bad]
+        k = np.linalg.norm(cand - points[bad, None], axis=2).argmin(axis=1)
+        out[bad] = cand[np.arange(bad.sum()), k]
+    return out
+
+
+def with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float) -> trimesh.Trimesh:
+    """The same surface with no edge longer than ``max_edge_m`` (CAD-like slivers subdivided)."""
+    if mesh.edges_unique_length.max() <= max_edge_m:
+        return mesh
+    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+class SurfaceQuery:
+    """Exact unsigned point-to-surface distances (m) to one mesh, prepared once for many queries.
+
+    Exact point-to-triangle distances (trimesh) over the ``candidates`` triangles whose
+    centroids are nearest the point (a KD-tree), after subdividing long edges to at most
+    ``max_edge_m`` so that the closest triangle is always among them (slivers of CAD or
+    convex-hull meshes would defeat a centroid search); memory stays bounded.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, candidates: int = 12, max_edge_m: float = 1.5e-3):
+        from scipy.spatial import cKDTree
+
+        self.mesh = with_short_edges(mesh, max_edge_m)
+        self.triangles = self.mesh.triangles
+        self.tree = cKDTree(self.mesh.triangles_center)
+        self.k = min(candidates, len(self.mesh.faces))
+        self.max_edge_m = float(self.mesh.edges_unique_length.max())
+
+    def within(self, points: np.ndarray, radius_m: float) -> np.ndarray:
+        """Boolean mask of the points closer than ``radius_m`` to the surface.
+
+        A point whose nearest triangle centroid is beyond ``radius_m`` plus the longest edge
+        is certainly farther (a centroid lies within one edge length of every point of its
+        triangle), so only the others need exact distances.
+        """
+        points = np.asarray(points, dtype=float)
+        centroid_distance, _ = self.tree.query(points, k=1, distance_upper_bound=radius_m + self.max_edge_m)
+        near = np.isfinite(centroid_distance)
+        result = np.zeros(len(points), bool)
+        if near.any():
+            result[near] = self.distance(points[near]) < radius_m
+        return result
+
+    def distance(self, points: np.ndarray, chunk: int = 50000) -> np.ndarray:
+        points = np.asarray(points, dtype=float)
+        out = np.empty(len(points))
+        for start in range(0, len(points), chunk):
+            block = points[start:start + chunk]
+            _, index = self.tree.query(block, k=self.k)
+            index = index.reshape(len(block), self.k)
+            repeated = np.repeat(block, self.k, axis=0)
+            nearest = closest_point_on_triangles(self.triangles[index.ravel()], repeated)
+            distance = np.linalg.norm(nearest - repeated, axis=1).reshape(len(block), self.k)
+            out[start:start + chunk] = distance.min(axis=1)
+        return out
+
+
+
+    def closest(self, points: np.ndarray, chunk: int = 50000):
+        """Closest surface point, its face (index into ``self.mesh``) and the distance (m) of each point."""
+        points = np.asarray(points, dtype=float)
+        n = len(points)
+        distance = np.empty(n)
+        closest = np.empty((n, 3))
+        face = np.empty(n, dtype=int)
+        for start in range(0, n, chunk):
+            block = points[start:start + chunk]
+            _, index = self.tree.query(block, k=self.k)
+            index = index.reshape(len(block), self.k)
+            repeated = np.repeat(block, self.k, axis=0)
+            nearest = closest_point_on_triangles(self.triangles[index.ravel()], repeated)
+            dist = np.linalg.norm(nearest - repeated, axis=1).reshape(len(block), self.k)
+            pick = dist.argmin(axis=1)
+            rows = np.arange(len(block))
+            distance[start:start + chunk] = dist[rows, pick]
+            closest[start:start + chunk] = nearest.reshape(len(block), self.k, 3)[rows, pick]
+            face[start:start + chunk] = index[rows, pick]
+        return closest, face, distance
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (m) to the surface, negative on the side opposite the closest face's normal.
+
+        For a closed, outward-oriented mesh that is negative inside; for an open articular
+        surface, negative behind it (the side its normals point away from). Exact near the
+        surface; far from an open surface the sign is that of the nearest face's plane.
+        """
+        points = np.asarray(points, dtype=float)
+        closest, face, distance = self.closest(points)
+        side = np.einsum("ij,ij->i", points - closest, self.mesh.face_normals[face])
+        return np.where(side < 0, -distance, distance)
+
+
+class SignedDistanceGrid:
+    """A signed distance field (m) of a surface sampled once on a regular grid, trilinear lookups.
+
+    The grid covers the mesh's bounding box (or ``bounds_m``, (2, 3) lower and upper corners: the
+    region that can come into contact) plus ``margin_m`` with spacing ``spacing_m``, in the
+    mesh's own frame. Node values are exact signed distances (:meth:`SurfaceQuery.signed_distance`)
+    clipped to +-``band_m``: nodes farther than the band from the surface hold +-band only
+    (contact never needs more). Lookups (:meth:`__call__`) are vectorised and O(1) per point;
+    points outside the grid read +``band_m`` (no contact). Trilinear interpolation of a distance
+    field errs by about spacing^2 / (8 R) for a surface of radius R (0.5 mm, R = 20 mm: 1.6 um).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, spacing_m: float = 0.5e-3, margin_m: float = 3e-3,
+                 band_m: float = 6e-3, bounds_m: np.ndarray | None = None):
+        if spacing_m <= 0 or margin_m < 0 or band_m <= 0:
+            raise ValueError("spacing_m and band_m must be positive, margin_m non-negative")
+        self.spacing_m = float(spacing_m)
+        self.band_m = float(band_m)
+        box = np.asarray(mesh.bounds if bounds_m is None else bounds_m, dtype=float)
+        lower = box[0] - margin_m
+        upper = box[1] + margin_m
+        self.shape = tuple(int(s) for s in np.ceil((upper - lower) / spacing_m).astype(int) + 1)
+        self.origin_m = lower
+        axes = [self.origin_m[i] + spacing_m * np.arange(self.shape[i]) for i in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        query = SurfaceQuery(mesh, candidates=8)
+        values = np.full(len(nodes), self.band_m)
+        # only nodes whose nearest triangle centroid is within band + the longest edge can lie
+        # within the band; they get exact distances
+        centroid_distance, _ = query.tree.query(nodes, k=1, distance_upper_bound=self.band_m + query.max_edge_m)
+        near = np.isfinite(centroid_distance)
+        values[near] = np.clip(query.signed_distance(nodes[near]), -self.band_m, self.band_m)
+        self.values_m = values.reshape(self.shape)
+
+    def __call__(self, points: np.ndarray, gradient: bool = False):
+        """Signed distance (m) at each point (n, 3), in the mesh frame; with ``gradient`` also d/dx (n, 3)."""
+        points = np.asarray(points, dtype=float)
+        u = (points - self.origin_m) / self.spacing_m
+        upper = np.asarray(self.shape) - 1
+        inside = np.all((u >= 0) & (u <= upper), axis=1)
+        i0 = np.clip(np.floor(u).astype(int), 0, upper - 1)
+        f = np.clip(u - i0, 0.0, 1.0)
+        v = self.values_m
+        ix, iy, iz = i0[:, 0], i0[:, 1], i0[:, 2]
+        c = np.empty((len(points), 2, 2, 2))
+        for a in (0, 1):
+            for b in (0, 1):
+                for d in (0, 1):
+                    c[:, a, b, d] = v[ix + a, iy + b, iz + d]
+        fx, fy, fz = f[:, 0:1, None], f[:, 1:2], f[:, 2]
+        cx = c[:, 0] * (1 - fx) + c[:, 1] * fx          # (n, 2, 2) over (y, z)
+        cxy = cx[:, 0] * (1 - fy) + cx[:, 1] * fy        # (n, 2) over z
+        value = cxy[:, 0] * (1 - fz) + cxy[:, 1] * fz
+        value = np.where(inside, value, self.band_m)
+        if not gradient:
+            return value
+        dx = c[:, 1] - c[:, 0]
+        dx = dx[:, 0] * (1 - fy) + dx[:, 1] * fy
+        gx = dx[:, 0] * (1 - fz) + dx[:, 1] * fz
+        dy = cx[:, 1] - cx[:, 0]
+        gy = dy[:, 0] * (1 - fz) + dy[:, 1] * fz
+        gz = cxy[:, 1] - cxy[:, 0]
+        grad = np.stack([gx, gy, gz], axis=1) / self.spacing_m
+        grad[~inside] = 0.0
+        return value, grad

@@ -1,0 +1,168 @@
+"""Articular contact: one interface, two models (elastic foundation here, finite element in
+:mod:`kneeflow.knee.contact_fe`).
+
+A contact pair is a *casting* surface (the deformable side: insert, patellar button or cartilage;
+a triangle mesh in its body frame, normals pointing out of the body, towards the opposing
+surface) and a *target* surface (rigid: femoral component or opposing cartilage; in its own body
+frame, sampled once as a :class:`~kneeflow.geometry.SignedDistanceGrid`). A model's
+``evaluate(casting_to_target)`` takes the 4x4 transform mapping casting-frame points into the
+target frame and returns a :class:`ContactResult` on the casting mesh, in the casting frame.
+
+Elastic foundation (Bei & Fregly 2004; as Smith et al. 2018, OpenSim-JAM
+``Smith2018ArticularContactForce``): the depth d of each casting triangle centre inside the
+target, the layer's thickness h, modulus E and Poisson ratio nu give the pressure
+
+* linear:     p = K d / h
+* nonlinear:  p = -K ln(1 - d / h)             (Blankevoort et al. 1991, J Biomech 24:1019)
+
+with K = (1 - nu) E / ((1 + nu)(1 - 2 nu)) (the confined-compression modulus). Two layers
+(cartilage on both sides, each its own E, nu, h) act in series: for the linear law
+p = d / (h1/K1 + h2/K2); for the nonlinear law the split d = d1 + d2 with equal pressures is
+solved per triangle (Newton). The force on each casting triangle is p A along -n (into the
+casting body).
+
+The depth is the signed distance of the triangle centre to the target surface (not a ray along
+the casting normal as in OpenSim-JAM): the two agree where the surfaces are nearly parallel,
+which is the articular case; at sharp target edges (a punch's rim) the distance field gives the
+distance to the nearest face instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from ..geometry import SignedDistanceGrid
+
+
+def confined_compression_modulus(youngs_modulus_pa: float, poisson_ratio: float) -> float:
+    """K = (1 - nu) E / ((1 + nu)(1 - 2 nu)) (Pa): the modulus of a laterally confined layer."""
+    if not (0.0 <= poisson_ratio < 0.5):
+        raise ValueError(f"Poisson ratio must be in [0, 0.5), got {poisson_ratio}")
+    nu = poisson_ratio
+    return (1 - nu) * youngs_modulus_pa / ((1 + nu) * (1 - 2 * nu))
+
+
+@dataclass(frozen=True)
+class Layer:
+    """An elastic layer on one side of a contact: Young's modulus (Pa), Poisson ratio, thickness (m)."""
+
+    youngs_modulus_pa: float
+    poisson_ratio: float
+    thickness_m: float
+
+    @property
+    def modulus_pa(self) -> float:
+        return confined_compression_modulus(self.youngs_modulus_pa, self.poisson_ratio)
+
+
+@dataclass
+class ContactResult:
+    """Contact on the casting mesh at one pose, in the casting body's frame (SI units).
+
+    ``pressure_pa`` and ``depth_m`` are per casting triangle; ``triangle_force_n`` is the force
+    the target exerts on each casting triangle; ``force_n``/``moment_nm`` their sum and moment
+    about the casting frame's origin (the force on the target body is the opposite).
+    """
+
+    pressure_pa: np.ndarray
+    depth_m: np.ndarray
+    triangle_force_n: np.ndarray
+    triangle_area_m2: np.ndarray
+    triangle_centre_m: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def force_n(self) -> np.ndarray:
+        return self.triangle_force_n.sum(axis=0)
+
+    @property
+    def moment_nm(self) -> np.ndarray:
+        return np.cross(self.triangle_centre_m, self.triangle_force_n).sum(axis=0)
+
+    def summary(self, mask: np.ndarray | None = None) -> dict:
+        """Force magnitude (N), vector (N), contact area (m^2), peak and mean pressure (Pa) and
+        centre of pressure (m, casting frame) over the triangles in ``mask`` (all by default).
+        """
+        m = slice(None) if mask is None else np.asarray(mask, bool)
+        p = self.pressure_pa[m]
+        a = self.triangle_area_m2[m]
+        f = self.triangle_force_n[m]
+        loaded = p > 0
+        magnitude = np.linalg.norm(f, axis=1)
+        total = float(magnitude.sum())
+        cop = (self.triangle_centre_m[m] * magnitude[:, None]).sum(axis=0) / total if total > 0 \
+            else np.full(3, np.nan)
+        return {"force_n": float(np.linalg.norm(f.sum(axis=0))), "force_vector_n": f.sum(axis=0),
+                "area_m2": float(a[loaded].sum()), "peak_pressure_pa": float(p.max(initial=0.0)),
+                "mean_pressure_pa": float((p[loaded] * a[loaded]).sum() / a[loaded].sum()) if loaded.any() else 0.0,
+                "centre_of_pressure_m": cop}
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 homogeneous transform to points (n, 3)."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+class ElasticFoundationContact:
+    """Elastic-foundation contact of a casting mesh against a rigid (or layered) target.
+
+    ``casting_layer`` is the deformable layer of the casting side; ``target_layer``, when given,
+    makes it a two-layer (series) foundation. ``law`` is ``"linear"`` or ``"nonlinear"``.
+    """
+
+    def __init__(self, casting: trimesh.Trimesh, target: trimesh.Trimesh | SignedDistanceGrid,
+                 casting_layer: Layer, target_layer: Layer | None = None, law: str = "linear",
+                 grid_spacing_m: float = 0.5e-3):
+        if law not in ("linear", "nonlinear"):
+            raise ValueError(f"law must be 'linear' or 'nonlinear', got {law!r}")
+        self.law = law
+        self.casting = casting
+        self.centres_m = np.asarray(casting.triangles_center)
+        self.normals = np.asarray(casting.face_normals)
+        self.areas_m2 = np.asarray(casting.area_faces)
+        # a trimesh is sampled once; anything else is used as a signed distance function
+        # ``target(points) -> distances`` (a SignedDistanceGrid, or an analytic one in tests)
+        self.target = SignedDistanceGrid(target, spacing_m=grid_spacing_m) \
+            if isinstance(target, trimesh.Trimesh) else target
+        self.layers = [casting_layer] + ([target_layer] if target_layer is not None else [])
+
+    def pressure(self, depth_m: np.ndarray) -> np.ndarray:
+        """Pressure (Pa) for depths (m; positive = overlap, zero or negative = no contact)."""
+        d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
+        if self.law == "linear":
+            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
+            return d / compliance
+        if len(self.layers) == 1:
+            layer = self.layers[0]
+            ratio = np.minimum(d / layer.thickness_m, 1 - 1e-9)
+            return -layer.modulus_pa * np.log1p(-ratio)
+        return self._two_layer_nonlinear(d)
+
+    def _two_layer_nonlinear(self, d: np.ndarray) -> np.ndarray:
+        """Equal pressure in two nonlinear layers in series: solve d1 + d2 = d per triangle (Newton on p)."""
+        (k1, h1), (k2, h2) = [(layer.modulus_pa, layer.thickness_m) for layer in self.layers]
+        # depths at or beyond h1 + h2 cannot be reached: cap them (a very large, finite pressure)
+        d = np.minimum(d, (1 - 1e-9) * (h1 + h2))
+        # depth of one layer at pressure p: h (1 - exp(-p / K)); total is monotone in p
+        p = d / (h1 / k1 + h2 / k2)  # the linear answer: a lower bound, Newton from below converges
+        for _ in range(100):
+            e1, e2 = np.exp(-p / k1), np.exp(-p / k2)
+            residual = h1 * (1 - e1) + h2 * (1 - e2) - d
+            slope = h1 * e1 / k1 + h2 * e2 / k2
+            step = residual / slope
+            p = np.maximum(p - step, 0.0)
+            if np.all(np.abs(residual) <= 1e-12 + 1e-10 * d):
+                break
+        return p
+
+    def evaluate(self, casting_to_target: np.ndarray) -> ContactResult:
+        """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame)."""
+        points = transform_points(casting_to_target, self.centres_m)
+        depth = -self.target(points)
+        pressure = self.pressure(depth)
+        force = -(pressure * self.areas_m2)[:, None] * self.normals
+        return ContactResult(pressure_pa=pressure, depth_m=depth, triangle_force_n=force,
+                             triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
