@@ -53,8 +53,9 @@ class _ExactSphere:
     def __init__(self, r):
         self.r = r
 
-    def __call__(self, points):
-        return np.linalg.norm(points, axis=1) - self.r
+    def __call__(self, points, gradient=False):
+        r = np.linalg.norm(points, axis=1)
+        return (r - self.r, points / r[:, None]) if gradient else r - self.r
 
 
 @pytest.mark.parametrize("target", ["exact", "grid"])
@@ -64,7 +65,7 @@ def test_rigid_sphere_on_linear_foundation(target):
     casting = _plane(size_m=0.03, n=240)
     R = 0.03
     if target == "exact":
-        sdf, tol = _ExactSphere(R), 2e-3
+        sdf, tol = _ExactSphere(R), 5e-3  # forces along the sphere normal: the vertical sum is 0.3 % below sum(p A)
     else:  # sampled from a faceted sphere: facets sit up to ~1 um inside the sphere
         sdf, tol = SignedDistanceGrid(trimesh.creation.icosphere(subdivisions=6, radius=R), spacing_m=0.25e-3,
                                       margin_m=1e-3, band_m=2e-3,
@@ -96,3 +97,14 @@ def test_two_layers_in_series():
     d1 = a.thickness_m * (1 - np.exp(-p / a.modulus_pa))
     d2 = b.thickness_m * (1 - np.exp(-p / b.modulus_pa))
     assert d1 + d2 == pytest.approx(0.5e-3, rel=1e-9)
+
+
+def test_energy_is_the_integral_of_the_force():
+    casting = _plane(size_m=0.02, n=10)
+    punch = trimesh.creation.box(extents=[0.03, 0.03, 0.02])
+    for law in ("linear", "nonlinear"):
+        model = ElasticFoundationContact(casting, punch, Layer(E, NU, H), law=law)
+        d = np.full(len(casting.faces), 0.4e-3)
+        h = 1e-9
+        de = (model.energy(d + h) - model.energy(d - h)) / (2 * h)
+        np.testing.assert_allclose(de, model.pressure(d) * model.areas_m2, rtol=1e-5)

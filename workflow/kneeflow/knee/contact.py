@@ -159,10 +159,42 @@ class ElasticFoundationContact:
         return p
 
     def evaluate(self, casting_to_target: np.ndarray) -> ContactResult:
-        """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame)."""
+        """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame).
+
+        Each loaded triangle is pushed along the target's outward normal (the gradient of its
+        distance field) at the triangle centre, so the contact force derives from the potential
+        sum(A * integral p dd) and equilibrium solves see a conservative field.
+        """
         points = transform_points(casting_to_target, self.centres_m)
-        depth = -self.target(points)
-        pressure = self.pressure(depth)
-        force = -(pressure * self.areas_m2)[:, None] * self.normals
-        return ContactResult(pressure_pa=pressure, depth_m=depth, triangle_force_n=force,
+        depth_m = np.zeros(len(points))
+        direction = -self.normals.copy()
+        distance, gradient = self.target(points, gradient=True)
+        depth_m = -distance
+        loaded = depth_m > 0
+        g = gradient[loaded] @ casting_to_target[:3, :3]      # target frame -> casting frame
+        norm = np.linalg.norm(g, axis=1)
+        ok = norm > 1e-9
+        rows = np.flatnonzero(loaded)[ok]
+        direction[rows] = g[ok] / norm[ok, None]
+        pressure = self.pressure(depth_m)
+        force = (pressure * self.areas_m2)[:, None] * direction
+        return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
                              triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
+
+    def energy(self, depth_m: np.ndarray) -> np.ndarray:
+        """Stored energy per triangle (J): A times the integral of the pressure over depth.
+
+        One linear layer: A K d^2 / (2 h); one nonlinear layer: A K h ((1 - r) ln(1 - r) + r),
+        r = d / h; two nonlinear layers: trapezoidal integration of :meth:`pressure`.
+        """
+        d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
+        if self.law == "linear":
+            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
+            return self.areas_m2 * d * d / (2 * compliance)
+        if len(self.layers) == 1:
+            layer = self.layers[0]
+            r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
+            return self.areas_m2 * layer.modulus_pa * layer.thickness_m * ((1 - r) * np.log1p(-r) + r)
+        steps = np.linspace(0.0, 1.0, 65)
+        values = np.stack([self.pressure(d * t) for t in steps])
+        return self.areas_m2 * d * np.trapezoid(values, steps, axis=0)
