@@ -94,6 +94,23 @@ def _cmd_ms(args) -> dict:
             "secondary_coordinates": qc["secondary_coordinates"]}
 
 
+def _cmd_knee(args) -> dict:
+    from .knee.stage import run_simulation
+
+    section = dict(_read_config(args.config).get("knee", {}))
+    if args.contact:
+        section["contact"] = args.contact
+    if getattr(args, "step", None):
+        section["step_deg"] = args.step
+    if args.knee_command == "passive-flexion":
+        qc = run_simulation(args.model, args.out, "passive-flexion", geometry_dir=args.geometry,
+                            config_section=section, max_flexion_deg=args.max_flexion)
+    else:
+        qc = run_simulation(args.model, args.out, "laxity", geometry_dir=args.geometry, config_section=section,
+                            test=args.test, flexion_deg=args.flexion, loads=args.loads)
+    return {k: qc[k] for k in ("simulation", "frames", "converged", "max_abs_residual", "pressure_maps")}
+
+
 def _cmd_osim(args) -> dict:
     from .ms.osim import parse_osim
 
@@ -154,6 +171,26 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--out", required=True, help="output folder")
     ms.add_argument("--config", help="YAML config; its 'ms:' section is used")
     ms.set_defaults(func=_cmd_ms)
+
+    knee = sub.add_parser("knee", help="knee model: passive flexion and laxity simulations (quasi-static)")
+    knee_sub = knee.add_subparsers(dest="knee_command", required=True)
+    for name, help_text in (("passive-flexion", "flex the knee from 0 deg, muscles at a low activation, gravity on"),
+                            ("laxity", "anterior drawer, varus-valgus or internal-external load sweep at one flexion")):
+        cmd = knee_sub.add_parser(name, help=help_text)
+        cmd.add_argument("--model", required=True, help="the knee: an OpenSim-JAM .osim (6-DOF knee_r and pf_r)")
+        cmd.add_argument("--geometry", help="folder of the contact meshes (default: next to the model, geometry/)")
+        cmd.add_argument("--contact", choices=["ef", "fe"], help="elastic foundation or finite element (default ef)")
+        cmd.add_argument("--out", required=True, help="output folder")
+        cmd.add_argument("--config", help="YAML config; its 'knee:' section is used")
+        if name == "passive-flexion":
+            cmd.add_argument("--max-flexion", type=float, required=True, metavar="DEG")
+            cmd.add_argument("--step", type=float, metavar="DEG", help="flexion step (default 2 deg)")
+        else:
+            cmd.add_argument("--test", required=True, choices=["anterior_drawer", "varus_valgus", "internal_external"])
+            cmd.add_argument("--flexion", type=float, required=True, metavar="DEG")
+            cmd.add_argument("--loads", type=float, nargs="+", required=True,
+                             help="load values: N for the drawer (+ anterior), N m for torques (+ varus, + internal)")
+        cmd.set_defaults(func=_cmd_knee)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
     osim.add_argument("model", help="OpenSim 4.x model file")

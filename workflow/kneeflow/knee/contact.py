@@ -181,6 +181,20 @@ class ElasticFoundationContact:
         return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
                              triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
 
+    def pressure_derivative(self, depth_m: np.ndarray) -> np.ndarray:
+        """dp/dd (Pa/m) at the given depths (zero where not in contact)."""
+        d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
+        loaded = np.asarray(depth_m) > 0
+        if self.law == "linear":
+            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
+            return np.where(loaded, 1.0 / compliance, 0.0)
+        if len(self.layers) == 1:
+            layer = self.layers[0]
+            r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
+            return np.where(loaded, layer.modulus_pa / (layer.thickness_m * (1 - r)), 0.0)
+        h = 1e-9
+        return np.where(loaded, (self.pressure(d + h) - self.pressure(np.maximum(d - h, 0.0))) / (2 * h), 0.0)
+
     def energy(self, depth_m: np.ndarray) -> np.ndarray:
         """Stored energy per triangle (J): A times the integral of the pressure over depth.
 

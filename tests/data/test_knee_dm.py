@@ -1,0 +1,52 @@
+"""The knee model from DM.osim: passive flexion by quasi-static equilibrium (elastic foundation)."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def dm_passive(dm_dir, tmp_path_factory):
+    from kneeflow.knee.stage import run_simulation
+
+    out = tmp_path_factory.mktemp("dm_knee")
+    qc = run_simulation(dm_dir / "DM.osim", out, "passive-flexion", config_section={"step_deg": 15.0},
+                        max_flexion_deg=30.0)
+    return out, qc
+
+
+def test_passive_flexion_converges_and_writes_every_file(dm_passive):
+    out, qc = dm_passive
+    assert qc["frames"] == 3 and all(qc["converged"])
+    assert max(qc["max_abs_residual"]) < 0.1
+    assert json.loads((out / "qc.json").read_text())["secondary_coordinates"][:2] == ["knee_add_r", "knee_rot_r"]
+    assert (out / "pressure").is_dir() and qc["pressure_maps"]
+    import trimesh
+    mesh = trimesh.load(out / "pressure" / qc["pressure_maps"][0], process=False)
+    assert len(mesh.faces) > 1000
+
+
+def test_grood_suntay_matches_the_osim_rotations(dm_passive):
+    """knee_r rotates Rz(-flex) Rx(add) Ry(rot) between its parent and child frames: the GS angles
+    of those frames are the .osim coordinates themselves."""
+    out, _ = dm_passive
+    kin = pd.read_csv(out / "kinematics.csv")
+    np.testing.assert_allclose(kin["tf_flexion_rad"], kin["knee_flex_r"], atol=1e-9)
+    np.testing.assert_allclose(kin["tf_adduction_rad"], kin["knee_add_r"], atol=1e-9)
+    np.testing.assert_allclose(kin["tf_internal_rotation_rad"], kin["knee_rot_r"], atol=1e-9)
+
+
+def test_forces_are_physical(dm_passive):
+    out, _ = dm_passive
+    forces = pd.read_csv(out / "forces.csv")
+    tf = forces["knee_contact_total_N"]
+    assert (tf > 20).all() and (tf < 2000).all()
+    np.testing.assert_allclose(forces["knee_contact_medial_N"] + forces["knee_contact_lateral_N"], tf, rtol=0.05)
+    # the patella is pressed harder onto the trochlea as the knee flexes
+    assert forces["pf_contact_total_N"].is_monotonic_increasing
+    bundles = [c for c in forces.columns if c.endswith("_N") and not c.startswith(("knee_contact", "pf_contact"))]
+    assert (forces[bundles] >= 0).all().all()

@@ -1,0 +1,248 @@
+"""A knee model: femur fixed, tibia and patella with six degrees of freedom each, held by ligament
+strands, articular contact, muscles, gravity and external loads.
+
+The model is expressed in the coordinates of an OpenSim model (:class:`~kneeflow.ms.osim.OsimModel`,
+read by the shared OpenSim reader): a 6-DOF tibiofemoral joint (flexion plus five secondary
+coordinates, e.g. ``knee_add_r knee_rot_r knee_tx_r knee_ty_r knee_tz_r`` of ``DM.osim``) and a 6-DOF
+patellofemoral joint (``pf_flex_r ... pf_tz_r``), so results carry that model's names and sign
+conventions. Ligament and muscle path lengths (wrapping included) come from the OpenSim path
+evaluator shared with the musculoskeletal stage (:mod:`kneeflow.ms.paths`, verified against
+OpenSim 4.6 to 1e-11 mm); Grood & Suntay coordinates are computed from the tibiofemoral joint's
+parent (femur) and child (tibia) frames and the patellofemoral joint's child (patella) frame.
+
+Everything in SI units; frames are OpenSim body frames (X anterior, Y superior, Z right).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..errors import InputError
+from ..meshio import load_mesh
+from ..ms.kinematics import body_transforms, coordinate_values, rigid_inverse
+from ..ms.muscle_model import RigidTendonMuscles
+from ..ms.osim import OsimModel, parse_osim
+from ..ms.paths import PathSet
+from .contact import ElasticFoundationContact, Layer
+from .kinematics import GS_COLUMNS, grood_suntay_coordinates
+from .ligaments import StrandSet, bundle_name
+
+
+@dataclass
+class ContactPair:
+    """An articular contact between a casting mesh on ``casting_body`` and a target on ``target_body``.
+
+    ``casting_in_body``/``target_in_body``: the meshes' frames in their bodies (4x4).
+    ``lateral_axis``: unit vector in the casting frame pointing laterally and ``split_point`` a
+    point (casting frame) on the medial-lateral dividing plane; triangles on the lateral side
+    make the lateral compartment (None: no split).
+    """
+
+    name: str
+    casting_body: str
+    target_body: str
+    casting_in_body: np.ndarray
+    target_in_body: np.ndarray
+    model: object
+    lateral_axis: np.ndarray | None = None
+    split_point: np.ndarray | None = None
+
+    def compartments(self) -> dict[str, np.ndarray]:
+        """Compartment name -> mask of the casting triangles (``total`` always)."""
+        centres = self.model.centres_m if hasattr(self.model, "centres_m") else None
+        out = {"total": None}
+        if self.lateral_axis is not None and centres is not None:
+            side = (centres - self.split_point) @ self.lateral_axis
+            out["medial"] = side < 0
+            out["lateral"] = side >= 0
+        return out
+
+
+@dataclass
+class KneeModel:
+    """The knee: an OpenSim model, which of its coordinates are free, its strands, muscles and contacts."""
+
+    osim: OsimModel
+    side: str
+    flexion: str
+    tibiofemoral: list[str]
+    patellofemoral: list[str]
+    femur: str
+    tibia: str
+    patella: str
+    strands: StrandSet
+    ligament_paths: PathSet
+    muscles: list[str]
+    muscle_paths: PathSet
+    muscle_model: RigidTendonMuscles | None
+    contacts: list[ContactPair]
+    femur_frame: np.ndarray            # GS proximal frame in the femur body (4x4)
+    tibia_frame: np.ndarray            # GS distal frame in the tibia body
+    patella_frame: np.ndarray          # GS distal frame in the patella body
+    posture: dict[str, float] = field(default_factory=dict)   # other coordinates (rad, m)
+    gravity_bodies: list[str] = field(default_factory=list)
+    source: str = ""
+
+    @property
+    def secondary(self) -> list[str]:
+        """The 11 secondary coordinates solved by equilibrium: 5 tibiofemoral, then 6 patellofemoral."""
+        return list(self.tibiofemoral) + list(self.patellofemoral)
+
+    def default_secondary(self) -> np.ndarray:
+        return np.array([self.osim.coordinates[c].default_value for c in self.secondary])
+
+    def coordinate_matrix(self, flexion_rad, secondary: np.ndarray) -> np.ndarray:
+        """Full model coordinates (n, n_coords) for flexion (n,) or scalar and secondary (n, 11)."""
+        secondary = np.atleast_2d(np.asarray(secondary, dtype=float))
+        n = secondary.shape[0]
+        names = self.osim.coordinate_names
+        values = {c: np.full(n, self.osim.coordinates[c].default_value) for c in names}
+        for c, v in self.posture.items():
+            values[c] = np.full(n, float(v))
+        values[self.flexion] = np.broadcast_to(np.asarray(flexion_rad, dtype=float), (n,)).copy()
+        for j, c in enumerate(self.secondary):
+            values[c] = secondary[:, j]
+        full, _ = coordinate_values(self.osim, values)
+        return np.stack([full[c] for c in names], axis=1)
+
+    def poses(self, Q: np.ndarray) -> dict[str, np.ndarray]:
+        """Ground poses (n, 4, 4) of every body at full coordinates ``Q`` (n, n_coords)."""
+        return body_transforms(self.osim, Q)
+
+    def grood_suntay(self, poses: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Tibiofemoral and patellofemoral Grood & Suntay coordinates, columns ``tf_<name>``, ``pf_<name>``."""
+        femur = poses[self.femur] @ self.femur_frame
+        out = {}
+        tf = grood_suntay_coordinates(femur, poses[self.tibia] @ self.tibia_frame, side=self.side).as_array()
+        pf = grood_suntay_coordinates(femur, poses[self.patella] @ self.patella_frame, side=self.side).as_array()
+        for k, c in enumerate(GS_COLUMNS):
+            out[f"tf_{c}"] = tf[..., k]
+        for k, c in enumerate(GS_COLUMNS):
+            out[f"pf_{c}"] = pf[..., k]
+        return out
+
+
+# ------------------------------------------------------------------------------------------------
+# building a knee from an .osim file
+# ------------------------------------------------------------------------------------------------
+
+def _joint_of(model: OsimModel, coordinate: str):
+    joint = model.joints.get(model.coordinates[coordinate].joint)
+    if joint is None:
+        raise InputError(model.path, f"coordinate {coordinate}", "a coordinate of a joint of the model")
+    return joint
+
+
+def _find_mesh(mesh_file: str, folders: list[Path]) -> Path:
+    for folder in folders:
+        for candidate in (folder / mesh_file, folder / "geometry" / mesh_file, folder / Path(mesh_file).name):
+            if candidate.is_file():
+                return candidate
+    raise InputError(mesh_file, "contact mesh", f"a mesh file in one of {', '.join(str(f) for f in folders)}",
+                     "not found")
+
+
+def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = "ef",
+                   geometry_dir: str | os.PathLike | None = None, muscles: list[str] | None = None,
+                   posture: dict[str, float] | None = None, contact_settings: dict | None = None,
+                   fe_settings: dict | None = None) -> KneeModel:
+    """Build a :class:`KneeModel` from an OpenSim-JAM model such as ``DM.osim`` or ``lenhart2015.osim``.
+
+    Expects a 6-DOF tibiofemoral joint (``knee_<s>``: flexion + 5 coordinates) and a 6-DOF
+    patellofemoral joint (``pf_<s>``), ``Blankevoort1991Ligament`` strands and, for contact,
+    ``Smith2018ArticularContactForce`` pairs of ``Smith2018ContactMesh`` meshes (material and
+    thickness from the file). ``contact``: ``"ef"`` (elastic foundation, the file's formulation)
+    or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`).
+    ``muscles``: the muscles acting on the knee (default: every muscle with a path point on the
+    tibia or patella or a body distal to them).
+    """
+    path = Path(path)
+    osim = parse_osim(path, skip_unsupported=True)
+    s = side[0]
+    tf_joint, pf_joint = f"knee_{s}", f"pf_{s}"
+    for j in (tf_joint, pf_joint):
+        if j not in osim.joints:
+            raise InputError(path, f"joint {j}", "a 6-DOF tibiofemoral joint knee_<side> and patellofemoral "
+                             "joint pf_<side> (OpenSim-JAM)", f"joints: {', '.join(osim.joints)}")
+    tfj, pfj = osim.joints[tf_joint], osim.joints[pf_joint]
+    if len(tfj.coordinates) != 6 or len(pfj.coordinates) != 6:
+        raise InputError(path, f"joints {tf_joint}/{pf_joint}", "six coordinates each",
+                         f"{len(tfj.coordinates)} and {len(pfj.coordinates)}")
+    flexion = tfj.coordinates[0]
+    femur, tibia, patella = tfj.parent_body, tfj.child_body, pfj.child_body
+    ligaments = [n for n, lig in osim.ligaments.items() if lig.applies_force]
+    strands = StrandSet(ligaments, [bundle_name(n) for n in ligaments],
+                        [osim.ligaments[n].linear_stiffness for n in ligaments],
+                        [osim.ligaments[n].slack_length for n in ligaments],
+                        [osim.ligaments[n].transition_strain for n in ligaments])
+    ligament_paths = PathSet(osim, [osim.ligaments[n].path for n in ligaments], ligaments)
+    distal = _distal_bodies(osim, tibia) | {patella}
+    if muscles is None:
+        muscles = [m for m, mus in osim.muscles.items()
+                   if mus.applies_force and any(p.body in distal for p in mus.path.points)
+                   and any(p.body not in distal for p in mus.path.points)]
+    missing = [m for m in muscles if m not in osim.muscles]
+    if missing:
+        raise InputError(path, "muscles", "muscles of the model", ", ".join(missing))
+    muscle_paths = PathSet(osim, [osim.muscles[m].path for m in muscles], muscles)
+    muscle_model = RigidTendonMuscles([osim.muscles[m] for m in muscles]) if muscles else None
+    folders = [Path(geometry_dir)] if geometry_dir else []
+    folders += [path.parent, path.parent / "geometry"]
+    contacts = []
+    settings = dict(contact_settings or {})
+    for name, force in osim.contact_forces.items():
+        if not force.applies_force:
+            continue
+        cast = osim.contact_meshes[force.casting_mesh]
+        target = osim.contact_meshes[force.target_mesh]
+        cast_mesh = load_mesh(_find_mesh(cast.mesh_file, folders), units="m", field=f"contact mesh {cast.name}")
+        target_mesh = load_mesh(_find_mesh(target.mesh_file, folders), units="m", field=f"contact mesh {target.name}")
+        if contact == "ef":
+            two_layer = force.use_lumped_contact_model is False
+            layer = Layer(cast.elastic_modulus, cast.poissons_ratio, cast.thickness)
+            other = Layer(target.elastic_modulus, target.poissons_ratio, target.thickness) if two_layer else None
+            law = "nonlinear" if (force.elastic_foundation_formulation or "linear") == "nonlinear" else "linear"
+            pair_model = ElasticFoundationContact(cast_mesh, target_mesh, layer, other, law=law,
+                                                  grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3))
+        elif contact == "fe":
+            from .contact_fe import FiniteElementContact  # noqa: PLC0415 (optional, heavier)
+            pair_model = FiniteElementContact.from_contact_surface(
+                cast_mesh, target_mesh, cast.elastic_modulus, cast.poissons_ratio, cast.thickness,
+                **(fe_settings or {}))
+        else:
+            raise InputError(None, "contact", "'ef' or 'fe'", repr(contact))
+        lateral, split = None, None
+        if cast.body == tibia:
+            # medial/lateral by the tibial Z axis (right: +Z lateral) through the casting centroid
+            R = rigid_inverse(cast.transform)[:3, :3]
+            lateral = R @ np.array([0.0, 0.0, 1.0 if s == "r" else -1.0])
+            split = cast_mesh.triangles_center.mean(axis=0)
+        contacts.append(ContactPair(name, cast.body, target.body, cast.transform, target.transform,
+                                    pair_model, lateral, split))
+    return KneeModel(
+        osim=osim, side=side, flexion=flexion, tibiofemoral=list(tfj.coordinates[1:]),
+        patellofemoral=list(pfj.coordinates), femur=femur, tibia=tibia, patella=patella,
+        strands=strands, ligament_paths=ligament_paths, muscles=list(muscles), muscle_paths=muscle_paths,
+        muscle_model=muscle_model, contacts=contacts, femur_frame=tfj.parent_offset,
+        tibia_frame=tfj.child_offset, patella_frame=pfj.child_offset, posture=dict(posture or {}),
+        gravity_bodies=sorted(distal), source=str(path))
+
+
+def _distal_bodies(model: OsimModel, body: str) -> set[str]:
+    """``body`` and every body whose joint chain passes through it."""
+    children: dict[str, list[str]] = {}
+    for j in model.joints.values():
+        children.setdefault(j.parent_body, []).append(j.child_body)
+    out, stack = set(), [body]
+    while stack:
+        b = stack.pop()
+        if b in out:
+            continue
+        out.add(b)
+        stack.extend(children.get(b, []))
+    return out

@@ -1,0 +1,123 @@
+"""Knee simulations on a :class:`~kneeflow.knee.model.KneeModel`: passive flexion and laxity tests.
+
+Each simulation is a sequence of quasi-static equilibria (:func:`~kneeflow.knee.equilibrium.solve_equilibrium`)
+at prescribed flexion angles, warm-started from the previous frame (linear extrapolation of the
+last two), and returns a :class:`SimulationResult` with one row per frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .equilibrium import EquilibriumError, EquilibriumSettings, KneeLoads, KneeState, solve_equilibrium
+from .model import KneeModel
+
+log = logging.getLogger("kneeflow.knee")
+
+
+@dataclass
+class SimulationResult:
+    """Frames of a knee simulation: the states, labels (what was applied) and timings."""
+
+    name: str
+    states: list[KneeState] = field(default_factory=list)
+    labels: list[dict] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+
+
+def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, labels,
+                    settings: EquilibriumSettings, q_start=None) -> SimulationResult:
+    result = SimulationResult(name)
+    previous: list[np.ndarray] = []
+    n = len(flexions_rad)
+    for k, (flexion, loads, label) in enumerate(zip(flexions_rad, loads_per_frame, labels)):
+        if len(previous) >= 2:
+            guess = 2 * previous[-1] - previous[-2]
+        elif previous:
+            guess = previous[-1]
+        else:
+            guess = q_start
+        start = time.perf_counter()
+        try:
+            state = solve_equilibrium(knee, flexion, guess, loads, settings)
+        except EquilibriumError:
+            if guess is None or not previous:
+                raise
+            # extrapolation can overshoot at a contact change: retry from the last solution
+            state = solve_equilibrium(knee, flexion, previous[-1], loads, settings)
+        elapsed = time.perf_counter() - start
+        previous.append(state.q)
+        result.states.append(state)
+        result.labels.append(label)
+        result.seconds.append(elapsed)
+        log.info("%s frame %d/%d (%s): %d iterations, %.2f s, max residual %.3g", name, k + 1, n,
+                 ", ".join(f"{a}={b:g}" for a, b in label.items()), state.iterations, elapsed,
+                 float(np.max(np.abs(state.residual))))
+    return result
+
+
+def passive_flexion(knee: KneeModel, max_flexion_deg: float, step_deg: float = 2.0,
+                    activation: float = 0.02, gravity: bool = True, min_flexion_deg: float = 0.0,
+                    settings: EquilibriumSettings | None = None) -> SimulationResult:
+    """Passive flexion from ``min_flexion_deg`` to ``max_flexion_deg`` in steps of ``step_deg``:
+    every muscle of the knee at constant ``activation`` (rigid tendon), gravity on the tibia,
+    patella and foot in the model's posture."""
+    if not (0 < step_deg <= 30):
+        raise ValueError(f"step_deg must be in (0, 30], got {step_deg}")
+    if not (-20 <= min_flexion_deg < max_flexion_deg <= 160):
+        raise ValueError(f"flexion range must lie within -20..160 deg, got {min_flexion_deg}..{max_flexion_deg}")
+    angles = np.arange(min_flexion_deg, max_flexion_deg + 1e-9, step_deg)
+    loads = KneeLoads(muscle_activation={m: activation for m in knee.muscles}, gravity=gravity)
+    return _solve_sequence(knee, "passive_flexion", np.deg2rad(angles), [loads] * len(angles),
+                           [{"flexion_deg": float(a)} for a in angles], settings or EquilibriumSettings())
+
+
+#: Laxity tests: name -> (which load, unit). Forces in N on the tibia along the femoral GS axes
+#: (anterior +X); torques in N m about them (varus +X for the right knee, internal +Y).
+LAXITY_TESTS = {"anterior_drawer": ("force", 0, "N"), "varus_valgus": ("moment", 0, "N m"),
+                "internal_external": ("moment", 1, "N m")}
+
+
+def laxity_test(knee: KneeModel, test: str, flexion_deg: float, loads_sweep, activation: float = 0.02,
+                gravity: bool = False, settings: EquilibriumSettings | None = None) -> SimulationResult:
+    """A laxity test at ``flexion_deg``: the tibia loaded by each value of ``loads_sweep`` in turn
+    (anterior drawer force in N, positive anterior; varus-valgus moment in N m, positive varus;
+    internal-external moment in N m, positive internal), muscles at ``activation``."""
+    if test not in LAXITY_TESTS:
+        raise ValueError(f"unknown laxity test {test!r}; expected one of {', '.join(LAXITY_TESTS)}")
+    kind, axis, unit = LAXITY_TESTS[test]
+    sign = 1.0 if knee.side == "right" or test == "anterior_drawer" else -1.0
+    frames, labels = [], []
+    for value in loads_sweep:
+        vec = np.zeros(3)
+        vec[axis] = sign * float(value)
+        frames.append(KneeLoads(muscle_activation={m: activation for m in knee.muscles}, gravity=gravity,
+                                tibia_force_n=vec if kind == "force" else np.zeros(3),
+                                tibia_moment_nm=vec if kind == "moment" else np.zeros(3)))
+        labels.append({"flexion_deg": float(flexion_deg), f"{test}_{unit.replace(' ', '')}": float(value)})
+    # solve the unloaded knee first, then sweep outward from it in both directions
+    order = np.argsort(np.abs(np.asarray(loads_sweep, dtype=float)), kind="stable")
+    settings = settings or EquilibriumSettings()
+    base = solve_equilibrium(knee, np.deg2rad(flexion_deg), None,
+                             KneeLoads(muscle_activation={m: activation for m in knee.muscles}, gravity=gravity),
+                             settings)
+    result = SimulationResult(f"{test}_{flexion_deg:g}deg")
+    solved: dict[int, KneeState] = {}
+    timings: dict[int, float] = {}
+    for i in order:
+        value = float(loads_sweep[i])
+        # warm start from the solved load nearest to this one on the same side
+        same = [j for j in solved if np.sign(float(loads_sweep[j])) == np.sign(value)]
+        start_q = solved[min(same, key=lambda j: abs(float(loads_sweep[j]) - value))].q if same else base.q
+        t0 = time.perf_counter()
+        solved[i] = solve_equilibrium(knee, np.deg2rad(flexion_deg), start_q, frames[i], settings)
+        timings[i] = time.perf_counter() - t0
+    for i in range(len(frames)):
+        result.states.append(solved[i])
+        result.labels.append(labels[i])
+        result.seconds.append(timings[i])
+    return result

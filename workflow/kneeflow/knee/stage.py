@@ -1,0 +1,158 @@
+"""Knee simulations as files: ``kinematics.csv``, ``forces.csv``, ``pressure/<frame>.ply``, ``qc.json``.
+
+``kinematics.csv``: one row per frame; the simulation's labels (e.g. ``flexion_deg``), the knee's
+``.osim`` coordinates under their own names (OpenSim units: rad, m) and the Grood & Suntay
+coordinates (``tf_*``/``pf_*``, SI units in the names). ``forces.csv``: every ligament bundle
+(``<bundle>_N``, summed strand tension), each contact pair's total, medial and lateral force,
+contact area and peak pressure, and every muscle's tension. Pressure maps: the casting mesh of
+each contact pair with a per-face ``pressure_pa`` property (PLY, metres, casting-body frame),
+at the chosen frames. Everything is written to a staging folder and moved into place only when
+the whole simulation succeeded.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import trimesh
+
+from ..errors import InputError
+from ..provenance import provenance, staged_directory, write_json
+from .equilibrium import EquilibriumError, EquilibriumSettings
+from .model import KneeModel, knee_from_osim
+from .simulate import SimulationResult, laxity_test, passive_flexion
+
+
+def kinematics_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
+    rows = []
+    for state, label in zip(result.states, result.labels):
+        row = dict(label)
+        row[knee.flexion] = state.flexion_rad
+        row.update({c: float(v) for c, v in zip(knee.secondary, state.q)})
+        gs = knee.grood_suntay({b: T[None] for b, T in state.poses.items()})
+        row.update({k: float(v[0]) for k, v in gs.items()})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def forces_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
+    rows = []
+    for state, label in zip(result.states, result.labels):
+        row = dict(label)
+        bundles = {}
+        for b, idx in knee.strands.bundles.items():
+            bundles[f"{b}_N"] = float(state.strand_force_n[idx].sum())
+        row.update(bundles)
+        for pair in knee.contacts:
+            res = state.contacts[pair.name]
+            for part, mask in pair.compartments().items():
+                summary = res.summary(mask)
+                row[f"{pair.name}_{part}_N"] = summary["force_n"]
+                if part == "total":
+                    row[f"{pair.name}_area_m2"] = summary["area_m2"]
+                    row[f"{pair.name}_peak_pressure_pa"] = summary["peak_pressure_pa"]
+        row.update({f"{m}_N": float(f) for m, f in zip(knee.muscles, state.muscle_force_n)})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def write_pressure_maps(knee: KneeModel, result: SimulationResult, frames, folder: Path) -> list[str]:
+    """One PLY per contact pair and chosen frame, per-face ``pressure_pa`` (casting frame, m)."""
+    written = []
+    folder.mkdir(parents=True, exist_ok=True)
+    for k in frames:
+        state = result.states[k]
+        for pair in knee.contacts:
+            mesh = getattr(pair.model, "casting", None) or getattr(pair.model, "surface", None)
+            if mesh is None:
+                continue
+            res = state.contacts[pair.name]
+            out = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+            if len(res.pressure_pa) != len(out.faces):
+                continue
+            out.face_attributes["pressure_pa"] = np.asarray(res.pressure_pa, dtype=np.float64)
+            name = f"frame{k:04d}_{pair.name}.ply"
+            out.export(folder / name, include_attributes=True)
+            written.append(name)
+    return written
+
+
+def _knee_section(config_section: dict | None) -> dict:
+    section = dict(config_section or {})
+    allowed = {"contact", "activation", "gravity", "step_deg", "equilibrium", "pressure_frames", "posture",
+               "grid_spacing_m", "fe"}
+    unknown = sorted(set(section) - allowed)
+    if unknown:
+        raise InputError(None, f"knee config: {', '.join(unknown)}", f"only {', '.join(sorted(allowed))}")
+    return section
+
+
+def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, contact: str = "ef",
+                   config_section: dict | None = None, **kwargs) -> dict:
+    """Build the knee from ``model_path`` (an ``.osim`` knee) and run ``simulation``
+    (``passive-flexion`` with ``max_flexion_deg``; ``laxity`` with ``test``, ``flexion_deg``,
+    ``loads``); write the files into ``out_dir``; return the QC summary."""
+    section = _knee_section(config_section)
+    model_path = Path(model_path)
+    if not model_path.is_file():
+        raise InputError(model_path, "--model", "an existing .osim knee model", "no such file")
+    if model_path.suffix.lower() != ".osim":
+        raise InputError(model_path, "--model", "an .osim knee (assembled knee files are not supported yet)",
+                         model_path.suffix)
+    contact = section.get("contact", contact)
+    t0 = time.perf_counter()
+    knee = knee_from_osim(model_path, contact=contact, geometry_dir=geometry_dir,
+                          posture=section.get("posture"),
+                          contact_settings={"grid_spacing_m": section.get("grid_spacing_m", 0.5e-3)},
+                          fe_settings=section.get("fe"))
+    build_s = time.perf_counter() - t0
+    eq = EquilibriumSettings(**section.get("equilibrium", {}))
+    activation = float(section.get("activation", 0.02))
+    if not (0.0 <= activation <= 1.0):
+        raise InputError(None, "knee.activation", "a muscle activation between 0 and 1", activation)
+    try:
+        if simulation == "passive-flexion":
+            result = passive_flexion(knee, kwargs["max_flexion_deg"], step_deg=float(section.get("step_deg", 2.0)),
+                                     activation=activation, gravity=bool(section.get("gravity", True)),
+                                     settings=eq)
+        elif simulation == "laxity":
+            result = laxity_test(knee, kwargs["test"], kwargs["flexion_deg"], kwargs["loads"],
+                                 activation=activation, gravity=bool(section.get("gravity", False)), settings=eq)
+        else:
+            raise InputError(None, "simulation", "passive-flexion or laxity", simulation)
+    except EquilibriumError as exc:
+        raise InputError(model_path, "equilibrium", "converged secondary coordinates at every frame",
+                         str(exc)) from None
+    kin = kinematics_table(knee, result)
+    forces = forces_table(knee, result)
+    frames = section.get("pressure_frames")
+    if frames is None:   # last frame and the frame of peak total contact force
+        total = forces[[c for c in forces.columns if c.endswith("_total_N")]].sum(axis=1)
+        frames = sorted({len(result.states) - 1, int(total.idxmax())})
+    qc = {
+        "simulation": result.name,
+        "model": str(model_path), "contact": contact,
+        "secondary_coordinates": knee.secondary,
+        "muscles": knee.muscles, "ligament_bundles": list(knee.strands.bundles),
+        "skipped_model_elements": knee.osim.skipped,
+        "frames": len(result.states),
+        "converged": [bool(s.converged) for s in result.states],
+        "iterations": [int(s.iterations) for s in result.states],
+        "max_abs_residual": [float(np.max(np.abs(s.residual))) for s in result.states],
+        "residual_units": "N for translational, N m for rotational coordinates",
+        "seconds_per_frame": result.seconds,
+        "model_build_s": build_s,
+        "equilibrium_settings": {k: getattr(eq, k) for k in eq.__dataclass_fields__},
+        "activation": activation,
+        "pressure_frames": [int(f) for f in frames],
+        "provenance": provenance(section, {"model": model_path}),
+    }
+    with staged_directory(out_dir, subdirs=("pressure",)) as tmp:
+        kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
+        forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
+        qc["pressure_maps"] = write_pressure_maps(knee, result, frames, tmp / "pressure")
+        write_json(tmp / "qc.json", qc)
+    return qc
