@@ -5,9 +5,12 @@
     static.trc                         2 s quiet standing (default pose, sub-millimetre sway)
     knee_extension.trc                 seated right knee extension, 90 -> 0 -> 90 deg in 4 s
     knee_extension_truth.sto           its true coordinates (radians / metres)
-    lunge.trc                          single-leg lunge (squat) on the right leg, 0 -> 70 -> 0 deg in 3 s
-    lunge_grf.mot                      ground reaction under the right foot (OpenSim GRF columns)
-    lunge_external_loads.xml           OpenSim 4 ExternalLoads (version 40000) applying it to calcn_r
+    lunge.trc                          stationary lunge (split squat), right leg in front, right knee
+                                       0 -> 90 -> 0 deg in 3 s, both feet on the floor
+    lunge_grf.mot                      ground reactions of two force plates, right foot (ground_force_*)
+                                       and left foot (1_ground_force_*), OpenSim GRF columns
+    lunge_external_loads.xml           OpenSim 4 ExternalLoads (version 40000) applying them to calcn_r
+                                       and calcn_l
     truth/<trial>_coordinates.sto      true coordinates of every trial (all model coordinates)
     truth/segment_lengths.json         true segment lengths of the generic model at this height
     truth/trials.json                  the summary returned by generate_demo_trials
@@ -18,6 +21,11 @@ other file is SI. Marker noise is white Gaussian, SD 0.5 mm per axis; the soft-t
 (STA) is a displacement of every thigh (femur_r, patella_r) and shank (tibia_r) marker, fixed in
 its segment's frame, of a few millimetres, proportional to knee flexion plus a slow (0.3 Hz)
 oscillation. The same seed gives byte-identical files.
+
+The lunge's ground reactions are dynamically consistent with its kinematics and the model's
+segment masses: the external wrench is the one the model's own inverse dynamics needs (no
+residual force or moment on the pelvis for the true motion), shared between the feet as described
+in :func:`ground_reaction_from_motion`.
 """
 
 from __future__ import annotations
@@ -29,11 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from ..ms.generic_model import load_generic_model
-from ..ms.kinematics import body_transforms, coordinate_values, default_coordinates, marker_positions
+from ..ms.kinematics import (axis_rotation, body_transforms, coordinate_values, default_coordinates,
+                             marker_positions)
 from ..ms.motion_io import write_storage
 
 __all__ = ["generate_demo_trials", "write_trc", "write_external_loads", "ground_reaction_from_motion",
-           "segment_lengths", "GRAVITY"]
+           "whole_body_wrench", "segment_lengths", "GRAVITY", "LUNGE"]
 
 GRAVITY = np.array([0.0, -9.80665, 0.0])
 NOISE_SD_M = 0.5e-3
@@ -41,6 +50,18 @@ GRF_COLUMNS = ["ground_force_vx", "ground_force_vy", "ground_force_vz",
                "ground_force_px", "ground_force_py", "ground_force_pz",
                "ground_torque_x", "ground_torque_y", "ground_torque_z"]
 _STA_BODIES = {"femur_r": (2.0e-3, 5.0e-3), "patella_r": (2.0e-3, 5.0e-3), "tibia_r": (1.5e-3, 4.0e-3)}
+#: The stationary lunge (angles in degrees, (start, depth) pairs ramped by the lunge profile s(t)).
+LUNGE = {
+    "duration_s": 3.0, "hold_s": 0.25, "descent_s": 1.1, "bottom_s": 0.3,
+    "knee_flex_r_deg": 90.0,                 # front knee 0 -> 90 deg
+    "ankle_flex_r_deg": (-26.0, 18.0),       # front shank inclined back (upright split stance) -> forward
+    "pelvis_tilt_deg": (-5.0, -5.0),         # negative = anterior tilt
+    "lumbar_ext_deg": (0.0, 0.0),            # negative = flexion
+    "step_m": 0.85,                          # rear foot behind the front one (at 1.75 m stature)
+    "rear_heel_lift_deg": (30.0, 60.0),      # rear foot on its metatarsal heads
+    "front_cop_fraction": 0.45,              # nominal front-foot CoP along heel -> toe (COM z target)
+    "cop_box_m": (0.025, 0.018),             # CoP bounds, +- x (rear foot) and +- z (both feet)
+}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -96,28 +117,38 @@ def write_trc(path, time_s, names, positions_m) -> Path:
 
 def write_external_loads(path, datafile: str, body: str = "calcn_r", name: str = "right_foot",
                          force_prefix: str = "ground_force_v", point_prefix: str = "ground_force_p",
-                         torque_prefix: str = "ground_torque_") -> Path:
-    """OpenSim 4 (document version 40000) ExternalLoads: one force applied to ``body``, in ground."""
-    text = f"""<?xml version="1.0" encoding="UTF-8" ?>
+                         torque_prefix: str = "ground_torque_", forces=None) -> Path:
+    """OpenSim 4 (document version 40000) ExternalLoads, forces and points expressed in ground.
+
+    One force applied to ``body`` by default; ``forces``: a list of dicts with the keys ``name``,
+    ``body``, ``force_prefix``, ``point_prefix`` and ``torque_prefix`` gives one ExternalForce
+    each (e.g. two force plates)."""
+    if forces is None:
+        forces = [dict(name=name, body=body, force_prefix=force_prefix, point_prefix=point_prefix,
+                       torque_prefix=torque_prefix)]
+    items = []
+    for f in forces:
+        items.append(f"""\t\t\t<ExternalForce name="{f['name']}">
+\t\t\t\t<appliesForce>true</appliesForce>
+\t\t\t\t<applied_to_body>{f['body']}</applied_to_body>
+\t\t\t\t<force_expressed_in_body>ground</force_expressed_in_body>
+\t\t\t\t<point_expressed_in_body>ground</point_expressed_in_body>
+\t\t\t\t<force_identifier>{f['force_prefix']}</force_identifier>
+\t\t\t\t<point_identifier>{f['point_prefix']}</point_identifier>
+\t\t\t\t<torque_identifier>{f['torque_prefix']}</torque_identifier>
+\t\t\t\t<data_source_name>Unassigned</data_source_name>
+\t\t\t</ExternalForce>
+""")
+    text = ("""<?xml version="1.0" encoding="UTF-8" ?>
 <OpenSimDocument Version="40000">
 \t<ExternalLoads name="externalloads">
 \t\t<objects>
-\t\t\t<ExternalForce name="{name}">
-\t\t\t\t<appliesForce>true</appliesForce>
-\t\t\t\t<applied_to_body>{body}</applied_to_body>
-\t\t\t\t<force_expressed_in_body>ground</force_expressed_in_body>
-\t\t\t\t<point_expressed_in_body>ground</point_expressed_in_body>
-\t\t\t\t<force_identifier>{force_prefix}</force_identifier>
-\t\t\t\t<point_identifier>{point_prefix}</point_identifier>
-\t\t\t\t<torque_identifier>{torque_prefix}</torque_identifier>
-\t\t\t\t<data_source_name>Unassigned</data_source_name>
-\t\t\t</ExternalForce>
-\t\t</objects>
+""" + "".join(items) + f"""\t\t</objects>
 \t\t<groups />
 \t\t<datafile>{datafile}</datafile>
 \t</ExternalLoads>
 </OpenSimDocument>
-"""
+""")
     return _atomic_write_text(Path(path), text)
 
 
@@ -158,25 +189,174 @@ def _com(model, poses: dict) -> tuple[np.ndarray, dict]:
     return total / msum, coms
 
 
-def ground_reaction_from_motion(model, time_s, q, floor_y: float = 0.0) -> np.ndarray:
-    """GRF table (n, 9) in :data:`GRF_COLUMNS` order consistent with the whole-body motion.
+# ---------------------------------------------------------------------------------------------
+# ground reactions from the model's inverse dynamics
+# ---------------------------------------------------------------------------------------------
 
-    Force ``F = sum_i m_i (a_i - g)`` (a_i: each body's COM acceleration, second differences of its
-    trajectory, ``np.gradient`` 2nd-order edges); point: the intersection with the floor of the line
-    through the whole-body COM along F (so F has no moment about the COM); free moment zero.
+#: Joint-moment scales (N m) of the load-sharing objective of :func:`ground_reaction_from_motion`,
+#: per leg coordinate (both sides): about the moment that the generic model's muscles supply at
+#: moderate activation in a deep lunge. Hip rotation, hip ab/adduction and subtalar are the weak
+#: directions of the model (few muscles, short moment arms; the gluteus maximus loses most of its
+#: extension arm beyond 70 deg of hip flexion), hence the small scales.
+LOAD_SHARING_SCALES_NM = {"hip_flex": 150.0, "hip_add": 50.0, "hip_rot": 15.0, "knee_flex": 150.0,
+                          "ankle_flex": 150.0, "subt_angle": 10.0}
+#: ... and of each foot's free moment about the vertical (N m).
+FREE_MOMENT_SCALE_NM = 20.0
+
+
+def _load_maps(model, time_s, q, bodies):
+    """Inverse dynamics of the motion without loads, ``tau0`` (n, c), and for every body in
+    ``bodies`` the generalized forces of a unit ground-frame wrench on it, ``J[body]`` (n, c, 6):
+    columns force x, y, z at the ground origin, then moment x, y, z. Inverse dynamics is linear in
+    the loads, ``tau = tau0 - sum_b J[b] w_b``. Unfiltered coordinates, quintic-spline derivatives
+    (:func:`kneeflow.ms.inverse_dynamics.inverse_dynamics` with ``cutoff_hz=None``)."""
+    import pybullet as p
+
+    from ..ms.inverse_dynamics import AppliedLoad, inverse_dynamics
+    from ..ms.multibody import build_multibody
+
+    n = len(time_s)
+    client = p.connect(p.DIRECT)
+    try:
+        mb = build_multibody(model, client)
+
+        def run(loads):
+            return inverse_dynamics(model, time_s, q, loads, cutoff_hz=None, multibody=mb).generalized_forces
+
+        tau0 = run(None)
+        maps = {}
+        for body in bodies:
+            J = np.empty(tau0.shape + (6,))
+            for k in range(6):
+                unit = np.zeros((n, 6))
+                unit[:, k] = 1.0
+                load = AppliedLoad(body=body, force=unit[:, :3], point=np.zeros((n, 3)), torque=unit[:, 3:],
+                                   name=f"unit_{k}")
+                J[:, :, k] = tau0 - run([load])
+            maps[body] = J
+    finally:
+        p.disconnect(client)
+    return tau0, maps
+
+
+def _wrench_from_maps(model, tau0, J):
+    """The ground-frame wrench whose generalized forces on the ground joint's six coordinates are
+    those of the unloaded motion (every body moves rigidly with the pelvis along them, so any
+    body's map ``J`` gives the same wrench)."""
+    from ..ms.inverse_dynamics import _ground_coordinates
+
+    cols = [model.coordinate_names.index(c) for c in _ground_coordinates(model)]
+    w = np.linalg.solve(J[:, cols, :], tau0[:, cols][:, :, None])[:, :, 0]
+    return w[:, :3], w[:, 3:]
+
+
+def whole_body_wrench(model, time_s, q) -> tuple[np.ndarray, np.ndarray]:
+    """External force (n, 3, N) and moment about the ground origin (n, 3, N m) that the motion needs,
+    from the model's inverse dynamics: the wrench the ground must apply so that inverse dynamics
+    leaves no residual force or moment on the pelvis. ``q``: every coordinate in model order
+    (dependent ones are recomputed from their independents)."""
+    qf = _full_q(model, np.asarray(q, float))
+    body = next(b for b, m in model.bodies.items() if m.mass > 0)
+    tau0, maps = _load_maps(model, np.asarray(time_s, float), qf, [body])
+    return _wrench_from_maps(model, tau0, maps[body])
+
+
+def _foot_constraints(W, bounds, friction, unit):
+    """Linear inequalities ``G y >= lo`` on the scaled share ``y`` of foot A (its wrench is
+    ``unit * y``, foot B's ``W - unit * y``): CoPs in their boxes, at least 10 % of the vertical
+    force on each foot, horizontal forces within ``friction`` x vertical. Wrench order: force x, y,
+    z, moment x, y, z about the ground origin; a CoP on the floor y = 0 is ``(M_z / F_y, -M_x / F_y)``."""
+    e = np.eye(6)
+    G, lo = [], []
+    for sign, (box_x, box_z) in ((1.0, bounds[0]), (-1.0, bounds[1])):
+        base = np.zeros(6) if sign > 0 else W          # load = base + sign * unit * y
+
+        def add(coef, rhs=0.0):                        # coef . load >= rhs
+            G.append(sign * coef * unit)
+            lo.append(rhs - coef @ base)
+
+        add(e[5] - box_x[0] * e[1])                    # M_z >= x_lo F_y
+        add(box_x[1] * e[1] - e[5])                    # M_z <= x_hi F_y
+        add(-e[3] - box_z[0] * e[1])                   # -M_x >= z_lo F_y
+        add(box_z[1] * e[1] + e[3])                    # -M_x <= z_hi F_y
+        add(e[1], 0.1 * W[1])
+        for comp in (0, 2):
+            add(friction * e[1] - e[comp])
+            add(friction * e[1] + e[comp])
+    return np.array(G), np.array(lo)
+
+
+def ground_reaction_from_motion(model, time_s, q, feet, friction: float = 0.6):
+    """Ground reactions under two feet (two force plates) consistent with the whole-body motion.
+
+    ``feet``: two dicts ``{"body", "cop_x": (lo, hi), "cop_z": (lo, hi)}`` (bounds of each foot's
+    centre of pressure on the floor y = 0, metres). The whole-body external wrench comes from the
+    model's inverse dynamics (:func:`whole_body_wrench`). How it is shared between the feet is
+    statically indeterminate in double stance; it is taken, frame by frame, as the share that
+    minimises the sum of the squared leg joint moments (inverse dynamics of the motion with the two
+    loads), each divided by its :data:`LOAD_SHARING_SCALES_NM` scale, plus the squared free moments
+    over :data:`FREE_MOMENT_SCALE_NM` (taken at the middle of each CoP box), with each centre of
+    pressure within its bounds, at least 10 % of the vertical force under each foot and horizontal
+    forces within ``friction`` x vertical per axis: one convex quadratic programme (OSQP, all frames
+    at once). The loads add up to the wrench exactly, so inverse dynamics of the motion with them
+    leaves zero residuals on the pelvis. Returns the two tables (n, 9) in :data:`GRF_COLUMNS` order
+    (points on the floor, free moment about the vertical) and the wrench (force, moment about the
+    ground origin).
     """
+    import osqp
+    import scipy.sparse as sp
+
     time_s = np.asarray(time_s, float)
-    poses = body_transforms(model, q)
-    com, coms = _com(model, poses)
-    F = np.zeros((time_s.size, 3))
-    for name, c in coms.items():
-        v = np.gradient(c, time_s, axis=0, edge_order=2)
-        a = np.gradient(v, time_s, axis=0, edge_order=2)
-        F += model.bodies[name].mass * (a - GRAVITY)
-    lam = (com[:, 1] - floor_y) / F[:, 1]
-    P = com - lam[:, None] * F
-    P[:, 1] = floor_y
-    return np.column_stack([F, P, np.zeros_like(F)])
+    qf = _full_q(model, np.asarray(q, float))
+    n = time_s.size
+    bodies = [f["body"] for f in feet]
+    tau0, maps = _load_maps(model, time_s, qf, bodies)
+    F_tot, M_tot = _wrench_from_maps(model, tau0, maps[bodies[0]])
+    if np.any(F_tot[:, 1] <= 0):
+        raise ValueError("ground_reaction_from_motion: the motion needs a pull from the floor")
+    W = np.column_stack([F_tot, M_tot])
+    cn = model.coordinate_names
+    kinds = {c: c.rsplit("_", 1)[0] for c in cn if c.endswith(("_r", "_l"))}
+    rows = np.array([cn.index(c) for c, k in kinds.items() if k in LOAD_SHARING_SCALES_NM])
+    scale = np.array([LOAD_SHARING_SCALES_NM[kinds[cn[i]]] for i in rows])
+    JA, JB = maps[bodies[0]], maps[bodies[1]]
+    tau_b = tau0 - np.einsum("ncj,nj->nc", JB, W)            # the whole wrench on foot B
+    D = JA - JB                                                # moving x from foot B to foot A
+    boxes = [[np.broadcast_to(np.asarray(f[k], float), (2,)) for k in ("cop_x", "cop_z")] for f in feet]
+    bw = float(np.mean(F_tot[:, 1]))
+    unit = np.array([bw, bw, bw, 0.1 * bw, 0.1 * bw, 0.1 * bw])    # scaled variables of order 1
+    free = [np.array([-bz.mean(), 0.0, bx.mean(), 0.0, 1.0, 0.0]) / FREE_MOMENT_SCALE_NM for bx, bz in boxes]
+    reg = 1e-6
+    P_blocks, q_vec, G_blocks, lo = [], [], [], []
+    for i in range(n):
+        # residuals r = b - A y: scaled joint moments, then the two scaled free moments
+        A = np.vstack([D[i][rows] / scale[:, None], -free[0], free[1]]) * unit[None, :]
+        b = np.concatenate([tau_b[i][rows] / scale, [0.0, free[1] @ W[i]]])
+        P_blocks.append(2.0 * (A.T @ A + reg * np.eye(6)))
+        q_vec.append(-2.0 * A.T @ b)
+        G, low = _foot_constraints(W[i], boxes, friction, unit)
+        G_blocks.append(G)
+        lo.append(low)
+    G_all = sp.csc_matrix(sp.block_diag(G_blocks))
+    lo = np.concatenate(lo)
+    prob = osqp.OSQP()
+    prob.setup(sp.csc_matrix(sp.block_diag(P_blocks)), np.concatenate(q_vec), G_all, lo,
+               np.full(lo.size, np.inf), eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True,
+               verbose=False)
+    res = prob.solve(raise_error=False)
+    if res.info.status_val != osqp.SolverStatus.OSQP_SOLVED or res.x is None:
+        raise RuntimeError(f"ground_reaction_from_motion: the load-sharing QP failed ({res.info.status})")
+    y = np.asarray(res.x, float)
+    if np.min(G_all @ y - lo) < -1e-6:
+        raise RuntimeError("ground_reaction_from_motion: the load-sharing QP solution violates its bounds")
+    share = unit * y.reshape(n, 6)
+    tables = []
+    for wrench in (share, W - share):
+        F, M = wrench[:, :3], wrench[:, 3:]
+        P = np.column_stack([M[:, 2] / F[:, 1], np.zeros(n), -M[:, 0] / F[:, 1]])
+        free_moment = M[:, 1] - np.cross(P, F)[:, 1]
+        tables.append(np.column_stack([F, P, np.zeros(n), free_moment, np.zeros(n)]))
+    return tables[0], tables[1], (F_tot, M_tot)
 
 
 def segment_lengths(model) -> dict:
@@ -220,7 +400,9 @@ def _sta(model, q, rng, knee_ref_rad: float, time_s) -> np.ndarray:
 
 
 def _rot_err(R, R0):
-    E = np.einsum("ji,njk->nik", R0, R)
+    """Small-angle rotation vector of R relative to R0 (both (n, 3, 3), or R0 (3, 3))."""
+    R0 = np.broadcast_to(R0, R.shape)
+    E = np.einsum("nji,njk->nik", R0, R)
     return 0.5 * np.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], axis=1)
 
 
@@ -243,38 +425,72 @@ def _pelvis_for_foot(model, q, target_T):
     return q
 
 
-def _solve_stance(model, q, target_T: np.ndarray, com_z: float, iters: int = 40) -> np.ndarray:
-    """Pelvis (closed form) keeps calcn_r at ``target_T``; subt_angle_r, hip_add_r and hip_rot_r
-    (vectorised Newton, finite differences) keep the whole-body COM at ``z = com_z`` (over the
-    stance foot) and the pelvis level (list 0) and facing forward (rotation 0)."""
+_LUNGE_UNKNOWNS = ("hip_flex_r", "hip_add_r", "hip_rot_r", "subt_angle_r",
+                   "hip_flex_l", "hip_add_l", "hip_rot_l", "knee_flex_l", "ankle_flex_l", "subt_angle_l")
+
+
+def _solve_lunge(model, q, front_T: np.ndarray, rear_T: np.ndarray, tilt: np.ndarray, com_z: np.ndarray,
+                 iters: int = 60) -> np.ndarray:
+    """Closed-chain split stance, vectorised Newton (finite-difference Jacobian) per frame.
+
+    The pelvis (closed form) keeps calcn_r at ``front_T`` (4, 4); hip_flex_r gives the pelvis
+    its (world) tilt ``tilt`` (n,), hip_add_r, hip_rot_r and subt_angle_r keep it level (list 0)
+    and facing forward (rotation 0) with the whole-body COM at ``z = com_z`` (n,); the six left-leg
+    coordinates put calcn_l at the pose ``rear_T`` (n, 4, 4). The other coordinates are as given.
+    """
     cn = model.coordinate_names
-    idx = [cn.index(c) for c in ("subt_angle_r", "hip_add_r", "hip_rot_r")]
-    jl, jr = cn.index("pelvis_list"), cn.index("pelvis_rot")
+    idx = [cn.index(c) for c in _LUNGE_UNKNOWNS]
+    jt, jl, jr = (cn.index(c) for c in ("pelvis_tilt", "pelvis_list", "pelvis_rot"))
 
     def err(qq):
-        qq = _pelvis_for_foot(model, qq, target_T)
-        com = _com(model, body_transforms(model, qq))[0]
-        return np.column_stack([com[:, 2] - com_z, qq[:, jl], qq[:, jr]])
+        qq = _pelvis_for_foot(model, qq, front_T)
+        poses = body_transforms(model, qq)
+        com = _com(model, poses)[0]
+        T = poses["calcn_l"]
+        return np.column_stack([qq[:, jt] - tilt, qq[:, jl], qq[:, jr], com[:, 2] - com_z,
+                                T[:, :3, 3] - rear_T[:, :3, 3], _rot_err(T[:, :3, :3], rear_T[:, :3, :3])])
 
     q = q.copy()
+    k = len(idx)
     for _ in range(iters):
         e = err(q)
-        if np.abs(e).max() < 1e-10:
+        if np.abs(e).max() < 1e-11:
             break
-        J = np.empty((q.shape[0], 3, 3))
-        for k, j in enumerate(idx):
+        J = np.empty((q.shape[0], k, k))
+        for c, j in enumerate(idx):
             qp = q.copy()
             qp[:, j] += 1e-6
-            J[:, :, k] = (err(qp) - e) / 1e-6
+            J[:, :, c] = (err(qp) - e) / 1e-6
         dx = np.linalg.solve(J, -e[:, :, None])[:, :, 0]
         q[:, idx] += np.clip(dx, -0.1, 0.1)
     else:
-        raise RuntimeError(f"lunge stance solve did not converge (error {np.abs(e).max():.3g})")
-    q = _pelvis_for_foot(model, q, target_T)
-    P = body_transforms(model, q)["calcn_r"]
-    if np.abs(P - target_T[None]).max() > 1e-9:
-        raise RuntimeError("lunge: the stance foot moved")
+        raise RuntimeError(f"lunge: the split-stance solve did not converge (error {np.abs(e).max():.3g})")
+    q = _pelvis_for_foot(model, q, front_T)
+    poses = body_transforms(model, q)
+    if np.abs(poses["calcn_r"] - front_T[None]).max() > 1e-9 or np.abs(poses["calcn_l"] - rear_T).max() > 1e-8:
+        raise RuntimeError("lunge: a foot moved")
+    for c in cn:                                # inverse kinematics keeps coordinates within range
+        coord = model.coordinates[c]
+        v = q[:, cn.index(c)]
+        if not coord.locked and coord.motion_type != "coupled" and (
+                v.min() < coord.range[0] - 1e-9 or v.max() > coord.range[1] + 1e-9):
+            raise RuntimeError(f"lunge: {c} leaves its range ({np.degrees(v.min()):.1f}-{np.degrees(v.max()):.1f} deg)")
     return q
+
+
+def _lunge_profile(t, hold: float, descent: float, bottom: float) -> np.ndarray:
+    """0 -> 1 -> 0: ``hold`` s still, descent over ``descent`` s, ``bottom`` s at depth, ascent over
+    ``descent`` s, still to the end. Descent and ascent are the 7th-order smooth step
+    ``35 x^4 - 84 x^5 + 70 x^6 - 20 x^7`` (velocity, acceleration and jerk zero at both ends), so
+    the trial starts and ends at rest and the accelerations have no kinks that a low-pass filter
+    of the measured coordinates would round off (a (1 - cos) profile starts with a step in
+    acceleration, a minimum-jerk one with a step in jerk)."""
+    def smooth(x):
+        x = np.clip(x, 0.0, 1.0)
+        return x ** 4 * (35.0 - 84.0 * x + 70.0 * x ** 2 - 20.0 * x ** 3)
+    t2 = hold + descent
+    t3 = t2 + bottom
+    return np.where(t < t2, smooth((t - hold) / descent), np.where(t < t3, 1.0, 1.0 - smooth((t - t3) / descent)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -283,7 +499,7 @@ def _solve_stance(model, q, target_T: np.ndarray, com_z: float, iters: int = 40)
 
 def generate_demo_trials(out_dir, seed: int = 0, mass_kg: float = 75.0, height_m: float = 1.75,
                          rate_hz: float = 100.0) -> dict:
-    """Write the static, seated knee-extension and single-leg lunge trials; return their summary."""
+    """Write the static, seated knee-extension and stationary-lunge trials; return their summary."""
     out = Path(out_dir)
     truth = out / "truth"
     model = load_generic_model(mass_kg=mass_kg, height_m=height_m, secondary="coupled")
@@ -350,38 +566,92 @@ def generate_demo_trials(out_dir, seed: int = 0, mass_kg: float = 75.0, height_m
                    "clears the floor by 3 cm (scaled) at 90 deg; hips 90 deg, left knee 90 deg; right knee "
                    "90 (1 + cos(2 pi t / 4 s)) / 2 deg, 4 s; STA reference angle 90 deg")
 
-    # 3. single-leg lunge (squat) on the right leg
+    # 3. stationary lunge (split squat): right foot forward on force plate 1, left foot behind on
+    #    force plate 2 with its heel raised; ground reactions from the whole-body inverse dynamics
     rng = np.random.default_rng([seed, 2])
-    T_dur = 3.0
-    t = trial_time(T_dur)
-    s = 0.5 * (1 - np.cos(2 * np.pi * t / T_dur))
+    L = LUNGE
+    t = trial_time(L["duration_s"])
+    s = _lunge_profile(t, L["hold_s"], L["descent_s"], L["bottom_s"])
+    ramp = lambda key: (L[key][0] + (L[key][1] - L[key][0]) * s) * deg   # noqa: E731
     stand = _q_matrix(model, 1, {})
     P0 = body_transforms(model, stand)
-    target_T = P0["calcn_r"][0]
     m0 = marker_positions(model, stand)[0]
+    front_T = P0["calcn_r"][0]                                   # the right foot stays as in standing
     heel, toe = m0[names.index("R.Heel")], m0[names.index("R.Toe")]
-    com_z = 0.5 * (heel[2] + toe[2])
-    q = _q_matrix(model, t.size, {"knee_flex_r": 70 * deg * s, "ankle_flex_r": 25 * deg * s,
-                                  "hip_flex_r": 80 * deg * s, "hip_flex_l": 10 * deg,
-                                  "knee_flex_l": 75 * deg, "hip_add_r": 0.0})
-    q = _solve_stance(model, q, target_T, com_z)
-    grf = ground_reaction_from_motion(model, t, q, floor_y=0.0)
-    info, qf = emit("lunge", t, q, rng, 70 * deg)
-    info["grf"] = str(write_storage(out / "lunge_grf.mot", t, GRF_COLUMNS, grf, name="lunge_grf"))
-    info["external_loads"] = str(write_external_loads(out / "lunge_external_loads.xml", "lunge_grf.mot"))
+    mtp_r = (front_T @ model.joints["mtp_r"].parent_offset)[:3, 3]
+    mid_r = 0.5 * (heel[2] + toe[2])
+    step = L["step_m"] * scale
+    mtp_l = (P0["calcn_l"][0] @ model.joints["mtp_l"].parent_offset)[:3, 3]
+    pivot = np.array([mtp_l[0] - step, 0.0, mtp_l[2]])           # left metatarsal heads, on the floor
+    box = L["cop_box_m"]
+    feet = [{"body": "calcn_r", "cop_x": (heel[0] + 0.1 * (toe[0] - heel[0]), mtp_r[0]),   # heel .. MT heads
+             "cop_z": (mid_r - box[1], mid_r + box[1])},
+            {"body": "calcn_l", "cop_x": (pivot[0] - box[0], pivot[0] + box[0]),
+             "cop_z": (pivot[2] - box[1], pivot[2] + box[1])}]
+    rear0 = P0["calcn_l"][0].copy()
+    rear0[0, 3] -= step
+    Rz = axis_rotation(np.array([0.0, 0.0, 1.0]), -ramp("rear_heel_lift_deg"))   # heel up about the pivot
+    rear_T = np.tile(np.eye(4), (t.size, 1, 1))
+    rear_T[:, :3, :3] = Rz @ rear0[:3, :3]
+    rear_T[:, :3, 3] = pivot + np.einsum("nij,j->ni", Rz, rear0[:3, 3] - pivot)
+    q = _q_matrix(model, t.size, {"knee_flex_r": L["knee_flex_r_deg"] * deg * s,
+                                  "ankle_flex_r": ramp("ankle_flex_r_deg"), "lumbar_ext": ramp("lumbar_ext_deg"),
+                                  "hip_flex_r": 30 * deg, "hip_flex_l": 0.0, "knee_flex_l": 40 * deg})
+    tilt = ramp("pelvis_tilt_deg")
+    # whole-body COM z between the feet in their quasi-static load share (nominal front CoP)
+    nominal_front = np.array([heel[0] + L["front_cop_fraction"] * (toe[0] - heel[0]), mid_r])
+    share = np.full(t.size, 0.6)
+    for _ in range(3):
+        q = _solve_lunge(model, q, front_T, rear_T, tilt, share * nominal_front[1] + (1 - share) * pivot[2])
+        com_x = _com(model, body_transforms(model, q))[0][:, 0]
+        share = (com_x - pivot[0]) / (nominal_front[0] - pivot[0])
+    grf_r, grf_l, _ = ground_reaction_from_motion(model, t, q, feet)
+    share = grf_r[:, 1] / (grf_r[:, 1] + grf_l[:, 1])
+    info, qf = emit("lunge", t, q, rng, L["knee_flex_r_deg"] * deg)
+    info["grf"] = str(write_storage(out / "lunge_grf.mot", t, GRF_COLUMNS + [f"1_{c}" for c in GRF_COLUMNS],
+                                    np.column_stack([grf_r, grf_l]), name="lunge_grf"))
+    info["external_loads"] = str(write_external_loads(
+        out / "lunge_external_loads.xml", "lunge_grf.mot",
+        forces=[dict(name="right_foot", body="calcn_r", force_prefix="ground_force_v",
+                     point_prefix="ground_force_p", torque_prefix="ground_torque_"),
+                dict(name="left_foot", body="calcn_l", force_prefix="1_ground_force_v",
+                     point_prefix="1_ground_force_p", torque_prefix="1_ground_torque_")]))
+    bw = mass_kg * -GRAVITY[1]
+    deepest = int(np.argmax(s))
     info["peak_knee_flex_deg"] = float(q[:, cn.index("knee_flex_r")].max() / deg)
     info["peak_hip_flex_deg"] = float(q[:, cn.index("hip_flex_r")].max() / deg)
     info["peak_ankle_flex_deg"] = float(q[:, cn.index("ankle_flex_r")].max() / deg)
-    info["mean_vertical_grf_over_bw"] = float(grf[:, 1].mean() / (mass_kg * -GRAVITY[1]))
-    info["peak_vertical_grf_over_bw"] = float(grf[:, 1].max() / (mass_kg * -GRAVITY[1]))
-    choices.append("lunge: single-leg stance on the right foot, calcn_r held at its standing pose (flat, "
-                   "on the floor); right knee 70 s(t), ankle dorsiflexion 25 s(t) deg, s = (1 - cos(2 pi t/3 s))/2; "
-                   "hip flexion 80 s(t) deg; pelvis 6 DOF solved in closed form so the foot stays put, and "
-                   "subt_angle_r, hip_add_r, hip_rot_r per frame so the whole-body COM stays above the "
-                   "heel-toe midline (z) with the pelvis level and facing forward; COM x is free; left leg lifted (hip 10, knee 75 deg)")
-    choices.append("lunge GRF: F = sum_i m_i (a_com_i - g), accelerations by np.gradient (2nd order) of each "
-                   "body's COM; point = floor intersection of the line through the whole-body COM along F; "
-                   "free moment 0; applied to calcn_r, force and point expressed in ground")
+    info["peak_knee_flex_l_deg"] = float(q[:, cn.index("knee_flex_l")].max() / deg)
+    info["trunk_lean_at_depth_deg"] = float(-(q[deepest, cn.index("pelvis_tilt")]
+                                             + q[deepest, cn.index("lumbar_ext")]) / deg)
+    info["mean_vertical_grf_over_bw"] = float((grf_r[:, 1] + grf_l[:, 1]).mean() / bw)
+    info["peak_vertical_grf_over_bw"] = float((grf_r[:, 1] + grf_l[:, 1]).max() / bw)
+    info["front_foot_peak_vertical_grf_over_bw"] = float(grf_r[:, 1].max() / bw)
+    info["front_foot_share_range"] = [float(share.min()), float(share.max())]
+    info["front_foot_share_at_depth"] = float(share[deepest])
+    choices.append(
+        f"lunge: stationary lunge (split squat), {L['duration_s']} s: still {L['hold_s']} s, descent "
+        f"{L['descent_s']} s, {L['bottom_s']} s at depth, ascent {L['descent_s']} s, still (s(t) 0 -> 1 -> 0, "
+        "7th-order smooth steps: zero velocity, acceleration and jerk at every junction). Right (front) foot "
+        f"flat at its standing pose; left (rear) foot {L['step_m']} m (x height/1.75 m) behind, heel raised "
+        f"{L['rear_heel_lift_deg'][0]} -> {L['rear_heel_lift_deg'][1]} deg about its metatarsal heads (mtp_l "
+        f"kept at 0: no toe markers). Right knee 0 -> {L['knee_flex_r_deg']} deg, right ankle "
+        f"{L['ankle_flex_r_deg'][0]} -> {L['ankle_flex_r_deg'][1]} deg, pelvis tilt {L['pelvis_tilt_deg'][0]} -> "
+        f"{L['pelvis_tilt_deg'][1]} deg, lumbar extension {L['lumbar_ext_deg'][0]} -> {L['lumbar_ext_deg'][1]} deg "
+        "(trunk upright: in the generic model the hip extensors, not the knee, limit a forward lean at 90 deg); "
+        "pelvis in closed form from the front foot; hip_flex_r (pelvis tilt), hip_add_r, hip_rot_r, subt_angle_r "
+        "(pelvis level and facing forward, whole-body COM z between the feet in their quasi-static load share) "
+        "and the six left-leg coordinates (rear-foot pose) by a vectorised Newton solve; every coordinate "
+        "within its range")
+    choices.append(
+        "lunge GRF: the whole-body external wrench from the model's inverse dynamics of the true motion "
+        "(kneeflow.ms.inverse_dynamics, no loads, no filtering), shared between two plates, right "
+        "(ground_force_*, applied to calcn_r) and left (1_ground_force_*, calcn_l), by the share that minimises "
+        "the squared leg joint moments over LOAD_SHARING_SCALES_NM plus the squared free moments over "
+        "FREE_MOMENT_SCALE_NM, CoPs within the right foot (10 % of heel-toe .. metatarsal heads, "
+        f"+-{box[1] * 1e3:.0f} mm of the heel-toe midline) and around the left metatarsal heads "
+        f"(+-{box[0] * 1e3:.0f} mm, +-{box[1] * 1e3:.0f} mm), >= 10 % of the vertical force and friction 0.6 per "
+        "foot (one OSQP QP); the two loads reproduce the wrench exactly: zero pelvis residuals on the true motion")
 
     lengths = dict(segment_lengths(model), mass_kg=float(mass_kg), height_m=float(height_m))
     summary["segment_lengths"] = str(_write_json(truth / "segment_lengths.json", lengths))

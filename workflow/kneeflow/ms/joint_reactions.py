@@ -72,6 +72,9 @@ class TibiofemoralReaction:
     long_axis: np.ndarray           # (3,)
     ml_axis: np.ndarray             # (n, 3) medial -> lateral
     ap_axis: np.ndarray             # (n, 3) e_long x e_ml
+    intersegmental_force: np.ndarray | None = None     # (n, 3) F_ID, N
+    intersegmental_moment: np.ndarray | None = None    # (n, 3) M_ID about the knee centre, N m
+    check_adduction_moment: np.ndarray | None = None   # (n,) M_ID on the joint's adduction axis, N m
 
 
 def _frames(x, name, n, source, width=3):
@@ -183,7 +186,8 @@ def tibiofemoral_reaction(muscle_forces, lines_of_action, intersegmental_force,
     return TibiofemoralReaction(contact_force=J, muscle_force=muscle_force, compressive=compressive,
                                 shear=shear, total=np.linalg.norm(J, axis=1), medial=medial,
                                 lateral=lateral, frontal_moment=M_fr, unbalanced_moment=unbalanced,
-                                liftoff=liftoff, long_axis=e_long, ml_axis=e_ml, ap_axis=e_ap)
+                                liftoff=liftoff, long_axis=e_long, ml_axis=e_ml, ap_axis=e_ap,
+                                intersegmental_force=F_id, intersegmental_moment=M_id)
 
 
 def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, loads=None, *,
@@ -193,16 +197,30 @@ def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, load
                              ) -> TibiofemoralReaction:
     """Tibiofemoral reaction of a right knee from a model, its motion and its muscle forces.
 
-    - Net intersegmental force on the tibia: Newton's law for the tibia and every body distal
-      to it, sum m (a_com - g) minus the external loads on them (a_com by differentiating the
-      centre-of-mass trajectories twice); frontal-plane moment: ``adduction_moment`` (the
-      inverse-dynamics generalised force of ``adduction``), about the tibia's anterior axis.
+    - Net intersegmental load on the tibia, both from the Newton-Euler equations of the tibia and
+      every body distal to it (centre-of-mass and angular-momentum trajectories differentiated
+      numerically), minus the external loads on them, about the knee centre (the origin of the
+      joint's frame on the tibia) and expressed in the tibia frame:
+      ``F_ID = sum m (a_com - g) - sum F_ext`` and
+      ``M_ID = sum [(c - O) x m (a_com - g) + dH_c/dt] - sum [(P - O) x F_ext + T_ext]``.
+      The whole moment vector is needed: the split uses its component about the tibia's anterior
+      axis, and the muscle moments it is balanced against are full 3-D moments in the tibia frame.
+      The inverse-dynamics generalized force of ``adduction`` alone is the moment about the joint's
+      adduction axis, which turns with the coupled knee rotation (about 15 deg at 90 deg of flexion
+      in the generic model): it leaves out the share of the large flexion moment that lies along the
+      tibial anterior axis (15-25 N m at 75-90 deg in the demo lunge, i.e. 0.4-0.6 kN taken
+      from one compartment and put on the other).
+      ``adduction_moment`` (that generalized force, optional) is therefore only a check:
+      ``check_adduction_moment`` of the result is the projection of M_ID on the joint's adduction
+      axis, which should match it.
     - Muscles crossing the knee (spanning ``flexion``) pull on the tibia along the segment from
       their last point on a distal body to the adjacent proximal point (straight segment,
       wrapping not applied to the direction). Muscles inserting on the patella act through the
       patellar tendon (ligaments between patella and tibia, resultant line): tendon force =
       ``tendon_to_quadriceps(flexion)`` x their force (from the patellofemoral coupling's
-      three-force equilibrium; 1.0 when not given).
+      three-force equilibrium); when not given, the ratio that gives the tendon the knee moment
+      the muscle has in the model (:func:`_tendon_to_quadriceps_from_moments`; a ratio of 1 would
+      ignore that the patella's path sets the quadriceps' moment arm).
     - Medial/lateral split at +-20 mm along the tibia's mediolateral axis (Winby et al. 2009).
     """
     from .kinematics import body_transforms, path_point_positions
@@ -225,23 +243,32 @@ def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, load
             stack.extend(children.get(body, []))
     poses = body_transforms(model, q)
     g = np.asarray(gravity, dtype=float)
+    R_tibia = poses[tibia][:, :3, :3]
+    to_tibia = lambda v: np.einsum("nji,nj->ni", R_tibia, v)  # noqa: E731 (R^T v per frame)
+    knee_centre_ground = np.einsum("nij,j->ni", R_tibia, joint.child_offset[:3, 3]) + poses[tibia][:, :3, 3]
+    d_dt = lambda x: np.gradient(x, time_s, axis=0)  # noqa: E731
     force_ground = np.zeros((n, 3))
+    moment_ground = np.zeros((n, 3))           # about the knee centre
     for body in distal:
         b = model.bodies[body]
         if b.mass <= 0:
             continue
-        com = np.einsum("nij,j->ni", poses[body][:, :3, :3], np.asarray(b.mass_center, float)) + poses[body][:, :3, 3]
-        acc = np.gradient(np.gradient(com, time_s, axis=0), time_s, axis=0)
-        force_ground += b.mass * (acc - g)
+        R = poses[body][:, :3, :3]
+        com = np.einsum("nij,j->ni", R, np.asarray(b.mass_center, float)) + poses[body][:, :3, 3]
+        f = b.mass * (d_dt(d_dt(com)) - g)
+        force_ground += f
+        W = np.einsum("nij,nkj->nik", d_dt(R), R)              # dR/dt R^T = [omega]x
+        omega = 0.5 * np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1)
+        H = np.einsum("nij,jk,nlk,nl->ni", R, np.asarray(b.inertia, float), R, omega)
+        moment_ground += np.cross(com - knee_centre_ground, f) + d_dt(H)
     for load in loads or []:
         if load.body in distal:
-            values = np.asarray(load.force, float)
+            values = np.column_stack([np.asarray(load.force, float), np.asarray(load.point, float),
+                                      np.asarray(load.torque, float)])
             if load.time_s is not None:
-                values = np.stack([np.interp(time_s, load.time_s, values[:, k]) for k in range(3)], axis=1)
-            force_ground -= values
-    R_tibia = poses[tibia][:, :3, :3]
-    to_tibia = lambda v: np.einsum("nji,nj->ni", R_tibia, v)  # noqa: E731 (R^T v per frame)
-    knee_centre_ground = np.einsum("nij,j->ni", R_tibia, joint.child_offset[:3, 3]) + poses[tibia][:, :3, 3]
+                values = np.stack([np.interp(time_s, load.time_s, values[:, k]) for k in range(9)], axis=1)
+            force_ground -= values[:, :3]
+            moment_ground -= np.cross(values[:, 3:6] - knee_centre_ground, values[:, :3]) + values[:, 6:9]
 
     names = list(muscle_names)
     crosses = spanning_mask(model, [model.muscles[m].path for m in names], [flexion])[:, 0]
@@ -252,17 +279,16 @@ def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, load
     points = np.zeros((n, len(names), 3))
     forces = np.nan_to_num(np.asarray(muscle_forces, dtype=float))
     flex = q[:, model.coordinate_names.index(flexion)]
-    ratio = np.ones(n) if tendon_to_quadriceps is None else np.asarray(tendon_to_quadriceps(flex), float)
+    ratio = None if tendon_to_quadriceps is None else np.asarray(tendon_to_quadriceps(flex), float)
     tendon_line = None
     if tendon:
-        tib_pts, pat_pts = [], []
-        for lig in tendon:
-            pts, _ = path_point_positions(model, lig.path, q)
-            bodies = [p.body for p in lig.path.points]
-            tib_pts.append(pts[:, bodies.index(tibia)])
-            pat_pts.append(pts[:, bodies.index("patella_r")])
-        tibial = np.mean(tib_pts, axis=0)
-        tendon_line = (tibial, np.mean(pat_pts, axis=0) - tibial)
+        tibial, patellar = _tendon_points(model, tendon, q, tibia)
+        tendon_line = (tibial, patellar - tibial)
+        if ratio is None:
+            on_patella = [m for k, m in enumerate(names) if crosses[k]
+                          and "patella_r" in {pt.body for pt in model.muscles[m].path.points}]
+            ratios = _tendon_to_quadriceps_from_moments(model, q, flexion, tendon, tibia, joint.parent_body,
+                                                        on_patella)
     for k, name in enumerate(names):
         if not crosses[k]:
             continue
@@ -271,7 +297,7 @@ def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, load
         bodies = [p.body for p in path.points]
         if "patella_r" in bodies and tendon_line is not None:
             start, direction = tendon_line
-            forces[:, k] *= ratio
+            forces[:, k] *= ratio if ratio is not None else ratios[name]
         else:
             distal_idx = [i for i, b in enumerate(bodies) if b in distal]
             if not distal_idx:
@@ -287,9 +313,76 @@ def knee_reaction_from_model(model, time_s, q, muscle_forces, muscle_names, load
         units[:, k] = to_tibia(direction / np.linalg.norm(direction, axis=1, keepdims=True))
         points[:, k] = to_tibia(start - knee_centre_ground)
     units[:, ~crosses] = np.array([0.0, 1.0, 0.0])
-    moment = None
+    reaction = tibiofemoral_reaction(forces, units, to_tibia(force_ground), to_tibia(moment_ground),
+                                     muscle_points=points, crosses_knee=crosses, source=source)
     if adduction_moment is not None:
-        moment = np.zeros((n, 3))
-        moment[:, 0] = np.asarray(adduction_moment, dtype=float)
-    return tibiofemoral_reaction(forces, units, to_tibia(force_ground), moment, muscle_points=points,
-                                 crosses_knee=crosses, source=source)
+        reaction.check_adduction_moment = np.einsum("ni,ni->n", moment_ground,
+                                                    _joint_axis_in_ground(model, joint, q, poses, adduction))
+    return reaction
+
+
+def _tendon_points(model, tendon, q, tibia):
+    """Mean tibial and patellar attachment points (n, 3), ground, of the patellar-tendon strands."""
+    from .kinematics import path_point_positions
+
+    tib_pts, pat_pts = [], []
+    for lig in tendon:
+        pts, _ = path_point_positions(model, lig.path, q)
+        bodies = [p.body for p in lig.path.points]
+        tib_pts.append(pts[:, bodies.index(tibia)])
+        pat_pts.append(pts[:, bodies.index("patella_r")])
+    return np.mean(tib_pts, axis=0), np.mean(pat_pts, axis=0)
+
+
+def _tendon_to_quadriceps_from_moments(model, q, flexion, tendon, tibia, femur, muscles,
+                                       step: float = 1e-4, limit: float = 2.0) -> dict:
+    """Patellar-tendon force per unit force of each quadriceps muscle: {muscle: (n,)}.
+
+    Without a patellofemoral force balance (no coupling diagnostics), the ratio is the one that
+    gives the tendon's pull on the tibia the generalized force on knee flexion that the muscle has
+    in the model (the moment static optimisation assigned it): ``F_t (u . dp/dq) = F_m r_m``, with
+    ``r_m = -dL_m/dq`` the muscle's moment arm about ``flexion`` along the model's (coupled)
+    patellar path, ``p`` the tendon's tibial attachment in the femur frame, ``u`` the unit direction
+    of the tendon force on the tibia (towards the patella), both derivatives by central differences
+    of ``step`` rad. Taking the tendon force equal to the quadriceps force instead (a ratio of 1)
+    breaks the knee's moment balance wherever the patella's path gives the quadriceps a smaller
+    moment arm than the tendon's: at 90 deg of flexion in the generic model 2 cm against 5 cm, so
+    the tendon force came out 2-2.5 times too large (the demo lunge's contact peak 7.4 instead of
+    3.7 body weights). Clipped to ``[0, limit]``.
+    """
+    from .kinematics import body_transforms, rigid_inverse
+    from .paths import muscle_tendon_lengths
+
+    j = model.coordinate_names.index(flexion)
+    qp, qm = q.copy(), q.copy()
+    qp[:, j] += step
+    qm[:, j] -= step
+    arms = -(muscle_tendon_lengths(model, qp, muscles) - muscle_tendon_lengths(model, qm, muscles)) / (2 * step)
+
+    def in_femur(qq):
+        tib, pat = _tendon_points(model, tendon, qq, tibia)
+        inv = rigid_inverse(body_transforms(model, qq)[femur])
+        return tuple(np.einsum("nij,nj->ni", inv[:, :3, :3], x) + inv[:, :3, 3] for x in (tib, pat))
+
+    tib, pat = in_femur(q)
+    u = (pat - tib) / np.linalg.norm(pat - tib, axis=1, keepdims=True)
+    dp = (in_femur(qp)[0] - in_femur(qm)[0]) / (2 * step)
+    arm_tendon = np.einsum("ni,ni->n", u, dp)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {m: np.clip(np.nan_to_num(arms[:, k] / arm_tendon, nan=1.0), 0.0, limit)
+                for k, m in enumerate(muscles)}
+
+
+def _joint_axis_in_ground(model, joint, q, poses, coordinate):
+    """(n, 3) ground direction of the rotation axis of ``joint`` driven by ``coordinate``."""
+    from .kinematics import axis_rotation, coordinate_values
+
+    values, _ = coordinate_values(model, q)
+    n = len(next(iter(values.values())))
+    R = np.einsum("nij,jk->nik", poses[joint.parent_body][:, :3, :3], joint.parent_offset[:3, :3])
+    for axis in joint.axes[:3]:
+        arg = values[axis.coordinates[0]] if axis.coordinates else np.zeros(n)
+        if axis.coordinates and axis.coordinates[0] == coordinate:
+            return np.einsum("nij,j->ni", R, axis.axis)
+        R = R @ axis_rotation(axis.axis, np.broadcast_to(axis.function.evaluate(arg), (n,)))
+    raise KeyError(f"{coordinate} drives no rotation of joint {joint.name}")

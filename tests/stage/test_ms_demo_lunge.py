@@ -1,0 +1,72 @@
+"""The demo lunge through the musculoskeletal stage: plausible muscle mechanics and knee contact.
+
+The demo subject (78 kg, 1.80 m, as in config/subjects.tsv) performs a stationary lunge to 90 deg of
+right-knee flexion with both feet on force plates (kneeflow.demo.trials). With ground reactions that
+are consistent with the motion, static optimisation of the generic model needs no muscle at its
+activation bound and almost no reserve, the pelvis residuals stay small, and the tibiofemoral
+contact force peaks within the range of static-optimisation estimates of generic models (in vivo,
+instrumented implants: about 2.5-4 body weights for lunges and deep knee bends, Kutzner et al.
+2010; here 2.5-5). The former single-leg trial failed all of these: a muscle at its bound in all
+301 frames, 6 N m RMS of ankle reserve, 7 N m RMS of pelvis-tilt residual and an 8.9 BW peak.
+"""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kneeflow.demo.trials import generate_demo_trials
+from kneeflow.ms.generic_model import write_osim
+from kneeflow.ms.stage import run_ms
+
+MASS_KG, HEIGHT_M = 78.0, 1.80
+
+
+@pytest.fixture(scope="module")
+def lunge(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demo_lunge")
+    trials = root / "trials"
+    generate_demo_trials(trials, seed=0, mass_kg=MASS_KG, height_m=HEIGHT_M)
+    model = write_osim(None, root / "generic_lower_limb.osim")
+    out = root / "ms"
+    run_ms(model, trials / "lunge.trc", out, grf_path=trials / "lunge_grf.mot",
+           external_loads_path=trials / "lunge_external_loads.xml", static_path=trials / "static.trc",
+           mass_kg=MASS_KG, config_section={"marker_cutoff_hz": 6.0, "coordinate_cutoff_hz": 6.0})
+    return out, json.loads((out / "qc.json").read_text())
+
+
+def test_no_muscle_pinned_at_its_bound_and_small_reserves(lunge):
+    out, qc = lunge
+    assert qc["frames_failed"] == []
+    assert len(qc["frames_at_bound"]) <= 3, qc["frames_at_bound"][:20]
+    activations = pd.read_csv(out / "activations.csv").drop(columns="time_s")
+    assert (activations.to_numpy() > 0.999).sum(axis=0).max() <= 3
+    dynamics = pd.read_csv(out / "id.csv")
+    for coordinate, rms in qc["reserve_use_rms"].items():
+        column = next(c for c in dynamics.columns if c.startswith(coordinate + "_"))
+        peak = float(np.abs(dynamics[column]).max())
+        assert rms <= max(0.05 * peak, 0.25), (coordinate, rms, peak)
+
+
+def test_pelvis_residuals_small(lunge):
+    _, qc = lunge
+    for name, summary in qc["pelvis_residuals"].items():
+        limit = 5.0 if summary["unit"] == "N" else 2.0            # N (about 0.7 % BW) / N m
+        assert summary["rms"] < limit, (name, summary)
+
+
+def test_tibiofemoral_contact_in_a_physiological_range(lunge):
+    out, qc = lunge
+    tf = qc["tibiofemoral_reaction"]
+    assert 2.5 <= tf["peak_total_body_weights"] <= 5.0, tf
+    assert tf["frames_with_liftoff"] == 0
+    reactions = pd.read_csv(out / "joint_reactions.csv")
+    medial, lateral = reactions["tf_medial_N"], reactions["tf_lateral_N"]
+    share = medial / (medial + lateral)
+    # medial share over the trial 55-75 % (in vivo ~55-70 %); at the peak the generic model's
+    # laterally inclined patellar tendon (coupled tibial rotation) moves load to the lateral side
+    assert 0.55 <= share.mean() <= 0.75, share.describe()
+    assert share[reactions["tf_total_N"].idxmax()] > 0.4
+    ik = pd.read_csv(out / "ik.csv")
+    knee = np.degrees(ik[next(c for c in ik.columns if c.startswith("knee_flex_r_"))])
+    assert 85 <= knee.max() <= 100                                    # a deep lunge
