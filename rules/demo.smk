@@ -2,6 +2,10 @@
 
 
 rule demo_subject:
+    input:
+        # the generator's own code: Snakemake tracks the script, not the modules it imports
+        generator=["workflow/kneeflow/demo/generate.py", "workflow/kneeflow/demo/anatomy.py",
+                   "workflow/kneeflow/demo/implants.py", "workflow/kneeflow/imaging/phantom.py"],
     output:
         ct="resources/demo/ct.nii.gz",
         cad=expand("resources/demo/cad/{part}.stl",
@@ -23,6 +27,9 @@ rule demo_subject:
 
 
 rule demo_trials:
+    input:
+        generator=["workflow/kneeflow/demo/trials.py", "workflow/kneeflow/ms/generic_model.py",
+                   "workflow/kneeflow/ms/data/generic_lower_limb.yaml"],
     output:
         model="resources/demo/generic_lower_limb.osim",
         trials=expand("resources/demo/trials/{name}",
