@@ -157,7 +157,7 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     patellofemoral joint (``pf_<s>``), ``Blankevoort1991Ligament`` strands and, for contact,
     ``Smith2018ArticularContactForce`` pairs of ``Smith2018ContactMesh`` meshes (material and
     thickness from the file). ``contact``: ``"ef"`` (elastic foundation, the file's formulation)
-    or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`).
+    or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`), or ``"none"``.
     ``muscles``: the muscles acting on the knee (default: every muscle with a path point on the
     tibia or patella or a body distal to them).
     """
@@ -196,7 +196,7 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     contacts = []
     settings = dict(contact_settings or {})
     for name, force in osim.contact_forces.items():
-        if not force.applies_force:
+        if not force.applies_force or contact == "none":
             continue
         cast = osim.contact_meshes[force.casting_mesh]
         target = osim.contact_meshes[force.target_mesh]
