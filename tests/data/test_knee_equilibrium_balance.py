@@ -13,8 +13,8 @@ pytestmark = pytest.mark.realdata
 
 
 def _straight_subset(knee):
-    from kneeflow.ms.paths import PathSet
     from kneeflow.knee.ligaments import StrandSet
+    from kneeflow.ms.paths import PathSet
 
     keep = [i for i, n in enumerate(knee.strands.names)
             if not knee.osim.ligaments[n].path.wraps and len(knee.osim.ligaments[n].path.points) == 2]
@@ -25,7 +25,7 @@ def _straight_subset(knee):
     knee.muscles = []
     knee.muscle_paths = PathSet(knee.osim, [], [])
     knee.muscle_model = None
-    return knee
+    return knee.finalize()
 
 
 def _point(state, knee, pp):

@@ -75,7 +75,7 @@ class EquilibriumSettings:
     max_step_rad: float = np.deg2rad(2.0)
     max_step_m: float = 1.0e-3
     characteristic_length_m: float = 0.03   # converts moments to forces in the residual norm
-    path_derivative: str = "virtual_work"   # dL/dq: "virtual_work" (OpenSim moment arms) or "central"
+    path_derivative: str = "central"        # dL/dq: "central" differences or "virtual_work" (OpenSim moment arms)
     energy_tolerance: float = 1e-7          # relative energy rise accepted when the residual falls
 
 
@@ -111,6 +111,7 @@ class _Evaluator:
         self.masses = {b: knee.osim.bodies[b].mass for b in knee.gravity_bodies if b in knee.osim.bodies}
         self.reference_tibia = None
         self._masks: dict = {}
+        self.posture_q = knee.coordinate_matrix(0.0, knee.default_secondary()[None])[0]
         self.fixed_muscle_forces = None
 
     def _lengths_and_arms(self, pathset, Q0: np.ndarray, key: str):
@@ -153,14 +154,18 @@ class _Evaluator:
                     qi[i] += sgn * h
                     rows.append(qi)
         secondary = np.array(rows)
-        Q = knee.coordinate_matrix(self.flexion, secondary)
-        poses = knee.poses(Q)
+        from .fastpaths import secondary_values
+        poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
+                                                 self.flexion, secondary), len(rows))
+        needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates \
+            or self.settings.path_derivative == "virtual_work"
+        Q = knee.coordinate_matrix(self.flexion, secondary) if needs_q else None
         if self.settings.path_derivative == "virtual_work":
             L, dL = self._lengths_and_arms(knee.ligament_paths, Q[:1], "ligaments")
             Lm, dLm = self._lengths_and_arms(knee.muscle_paths, Q[:1], "muscles")
         else:
-            L = knee.ligament_paths.lengths(Q) if knee.strands.names else np.zeros((len(rows), 0))
-            Lm = knee.muscle_paths.lengths(Q) if knee.muscles else np.zeros((len(rows), 0))
+            L = knee.fast_ligaments.lengths(poses, Q)
+            Lm = knee.fast_muscles.lengths(poses, Q)
             dL = (L[1::2] - L[2::2]) / (2 * h)           # (11, n_strands)
             dLm = (Lm[1::2] - Lm[2::2]) / (2 * h)
         F = knee.strands.forces(L[0])
@@ -219,7 +224,7 @@ class _Evaluator:
             energy -= float(value) * float(q[self.index[name]])
         state = KneeState(q=q.copy(), flexion_rad=self.flexion, residual=g.copy(), strand_length_m=L[0],
                           strand_force_n=F, muscle_length_m=Lm[0], muscle_force_n=Fm, contacts=contacts,
-                          poses={b: T[0] for b, T in poses.items()})
+                          poses={b: np.array(T[0]) for b, T in poses.items()})
         state.energy_j = energy
         return g, K, state
 

@@ -87,6 +87,27 @@ class KneeModel:
     posture: dict[str, float] = field(default_factory=dict)   # other coordinates (rad, m)
     gravity_bodies: list[str] = field(default_factory=list)
     source: str = ""
+    fast_poses: object = None              # KneePoses (set by finalize)
+    fast_ligaments: object = None          # KneePathLengths
+    fast_muscles: object = None
+
+    def finalize(self) -> "KneeModel":
+        """Prepare the batched pose and path evaluators (after changing strands, muscles or posture)."""
+        from .fastpaths import KneePathLengths, KneePoses
+        posture_q = self.coordinate_matrix(0.0, self.default_secondary()[None])[0]
+        tf_joint = self.osim.coordinates[self.flexion].joint
+        pf_joint = self.osim.coordinates[self.patellofemoral[0]].joint
+        dependents = {c.dependent for c in self.osim.constraints if c.enforced}
+        coupled = [c for c in [self.flexion] + self.secondary if c in dependents]
+        if coupled:
+            raise InputError(self.source, "knee coordinates", "independent knee coordinates (not coupled)",
+                             ", ".join(coupled))
+        self.fast_poses = KneePoses(self.osim, tf_joint, pf_joint, posture_q, self.gravity_bodies)
+        self.fast_ligaments = KneePathLengths(self.osim, [self.osim.ligaments[n].path for n in self.strands.names],
+                                              list(self.strands.names))
+        self.fast_muscles = KneePathLengths(self.osim, [self.osim.muscles[m].path for m in self.muscles],
+                                            list(self.muscles))
+        return self
 
     @property
     def secondary(self) -> list[str]:
@@ -230,7 +251,7 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
         strands=strands, ligament_paths=ligament_paths, muscles=list(muscles), muscle_paths=muscle_paths,
         muscle_model=muscle_model, contacts=contacts, femur_frame=tfj.parent_offset,
         tibia_frame=tfj.child_offset, patella_frame=pfj.child_offset, posture=dict(posture or {}),
-        gravity_bodies=sorted(distal), source=str(path))
+        gravity_bodies=sorted(distal), source=str(path)).finalize()
 
 
 def _distal_bodies(model: OsimModel, body: str) -> set[str]:
