@@ -9,6 +9,17 @@ StaticOptimization does), and writes ``benchmarks/results/ms_vs_opensim.json``: 
 RMS difference as a percentage of that muscle's OpenSim peak, the correlation of the ten largest
 muscles, and the time per frame of both.
 
+Three things OpenSim's StaticOptimization does that the comparison must do too: activation bounds
+are the muscles' ``min_control``/``max_control`` with OpenSim's per-type default (0.01 for a
+Millard2012EquilibriumMuscle without ``min_control``, as in lenhart2015.osim;
+``muscle_model.activation_bounds``); the force-velocity curve sees the path's lengthening speed
+(moment arms x filtered speeds, ``muscle_model.lengthening_speeds``), not a finite difference of
+lengths that jump where a wrap switches (DM's gracilis); and the model's other forces stay in the
+equations (Lenhart's knee_flex_r damper, ``static_optimization.coordinate_spring_forces``). The
+JSON's ``agreement_with_opensim`` checks that OpenSim's solution satisfies our equations and that
+our objective is never above OpenSim's on the same right-hand side. The reference should be
+converged (``opensim_reference.py`` defaults: 1e-6, see its SO_CONVERGENCE note).
+
 Usage: ``.venv/bin/python benchmarks/ms_vs_opensim.py`` (after ``opensim_reference.py --model dm``)
 """
 
@@ -54,11 +65,10 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(REPO / "workflow"))
     from kneeflow.ms.inverse_dynamics import inverse_dynamics, loads_from_external_loads
     from kneeflow.ms.motion_io import read_external_loads, read_storage
-    from kneeflow.ms.muscle_model import RigidTendonMuscles
+    from kneeflow.ms.muscle_model import RigidTendonMuscles, activation_bounds, lengthening_speeds
     from kneeflow.ms.osim import parse_force_set, parse_osim
     from kneeflow.ms.paths import moment_arms, muscle_tendon_lengths, spanning_mask
-    from kneeflow.ms.stage import activation_bounds
-    from kneeflow.ms.static_optimization import solve_static_optimization
+    from kneeflow.ms.static_optimization import coordinate_spring_forces, solve_static_optimization
 
     ref = np.load(reference, allow_pickle=False)
     summary = json.loads(reference.with_suffix(".json").read_text())
@@ -84,10 +94,18 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     q = dynamics.q
     lengths = muscle_tendon_lengths(model, q, muscles)
-    velocities = np.gradient(lengths, dynamics.time_s, axis=0)
     arms, _ = moment_arms(model, q, muscle_names=muscles, coordinate_names=so_coords)
+    # lengthening speed from the moment arms and the filtered speeds, as OpenSim (a finite
+    # difference of the lengths spikes where a path's wrapping switches between frames)
+    qdot = np.stack([dynamics.qdot[:, dynamics.coordinate_names.index(c)] for c in so_coords], axis=1)
+    velocities = lengthening_speeds(arms, qdot)
     t_geometry = time.perf_counter() - t0
-    tau = np.stack([dynamics.column(c) for c in so_coords], axis=1)
+    tau_id = np.stack([dynamics.column(c) for c in so_coords], axis=1)
+    # OpenSim's SO keeps the model's other forces (here SpringGeneralizedForce dampers) in its
+    # equations, while the ID above (like OpenSim's, forces_to_exclude = All) has none
+    q_so = np.stack([dynamics.q[:, dynamics.coordinate_names.index(c)] for c in so_coords], axis=1)
+    springs = coordinate_spring_forces(model.forces, so_coords, q_so, qdot)
+    tau = tau_id - springs
     reserve_records = parse_force_set(DM / spec["reserves"], model)
     reserve_by_coordinate = {r.properties.get("coordinate"): float(r.properties.get("optimal_force", 1.0))
                              for r in reserve_records.values() if r.type == "CoordinateActuator"}
@@ -112,15 +130,65 @@ def main(argv=None) -> int:
         per_muscle[name] = {"peak_opensim_N": peak, "rms_N": rms,
                             "rms_percent_of_peak": 100 * rms / peak if peak > 1e-6 else None, "r": corr}
     largest = sorted(muscles, key=lambda m: -per_muscle[m]["peak_opensim_N"])[:10]
+
+    # Same problem? OpenSim's solution put into our equations, and the objectives compared. The
+    # other coordinates (pelvis, left leg, trunk, arms) carry no muscle and OpenSim solves them
+    # with their reserves alone, identically in both: they are left out of both objectives.
+    act_o = ref["so_activations"]
+    reserve_names = [str(n) for n in ref["so_reserve_names"]]
+    reserve_cols = {n: i for i, n in enumerate(reserve_names)}
+    ctrl_o = np.zeros((len(so_time), len(so_coords)))
+    for c_i, c in enumerate(so_coords):
+        if f"{c}_reserve" in reserve_cols and np.isfinite(reserves[c_i]):
+            ctrl_o[:, c_i] = ref["so_reserve_controls"][:, reserve_cols[f"{c}_reserve"]]
+    r_fill = np.nan_to_num(reserves)
+    residual_o = np.einsum("nmc,nm->nc", arms, act_o * gain + passive) + ctrl_o * r_fill - tau
+    obj_o = (act_o ** 2).sum(axis=1) + (ctrl_o ** 2).sum(axis=1)
+    # our QP on the generalised forces OpenSim's solution actually produces (tau + its residual):
+    # if both solve the same problem, ours can be no worse than OpenSim's at any frame
+    so_on_o = solve_static_optimization(arms, gain, passive, tau + residual_o, reserves,
+                                        activation_bounds=activation_bounds([model.muscles[m] for m in muscles]))
+    both = good & so_on_o.ok
+    d_obj = so.objective - obj_o
+    d_fair = so_on_o.objective - obj_o
+    agreement = {
+        "opensim_solution_residual_in_our_equations_N_m": {
+            "median": float(np.median(np.abs(residual_o[good]))),
+            "p95": float(np.percentile(np.abs(residual_o[good]), 95)),
+            "max": float(np.abs(residual_o[good]).max()),
+            "max_per_coordinate": {c: float(np.abs(residual_o[good, i]).max()) for i, c in enumerate(so_coords)}},
+        "opensim_gain_relative_difference": {
+            "median": float(np.nanmedian(np.abs(ref["so_forces"][good] / act_o[good] - gain[good])
+                                         / np.maximum(gain[good], 1e-9)))},
+        "objective_ours_minus_opensim": {
+            "median": float(np.median(d_obj[good])), "max": float(d_obj[good].max()),
+            "frames_ours_higher_by_1e-9": int((d_obj[good] > 1e-9).sum())},
+        "objective_ours_on_opensim_achieved_tau_minus_opensim": {
+            "median": float(np.median(d_fair[both])), "max": float(d_fair[both].max()),
+            "frames_ours_higher_by_1e-9": int((d_fair[both] > 1e-9).sum()), "frames": int(both.sum())},
+        "note": "objective = sum of squared activations + squared reserve controls of the SO "
+                "coordinates; 'on OpenSim-achieved tau' re-solves our QP with the right-hand side "
+                "OpenSim's solution actually meets in our equations (tau + its residual), so both "
+                "solve the same problem and ours must not be higher",
+    }
     opensim_ms = float(summary["so"]["per_frame_ms_mean"])
     ours_ms = 1e3 * float(np.mean(so.solve_time))
     figures = {
         "model": f"{spec['osim']}, trial {spec['trial']}",
         "settings": "OpenSim IK coordinates; knee secondary and pf_r locked at defaults; ligaments out; "
-                    f"{spec['reserves']}; activation bounds = the muscles' min/max_control; sum of squared "
-                    "activations and reserve controls; rigid tendon, "
-                    "no passive force, OpenSim's pennation evaluation (as OpenSim's StaticOptimization)",
+                    f"{spec['reserves']}; activation bounds = the muscles' min/max_control with OpenSim's "
+                    "per-type default (0.01 for Millard2012EquilibriumMuscle when absent); sum of squared "
+                    "activations and reserve controls; rigid tendon, no passive force, OpenSim's pennation "
+                    "evaluation; lengthening speeds from moment arms x filtered speeds; the model's "
+                    "SpringGeneralizedForce dampers in the equations (as OpenSim's StaticOptimization)",
         "limits": LIMITS, "frames_compared": int(good.sum()), "so_coordinates": so_coords,
+        "opensim_so_settings": {k: summary["so"].get(k) for k in (
+            "optimizer_convergence_criterion", "optimizer_max_iterations", "n_frames_failed",
+            "n_frames_constraint_violation_above_0.0001")},
+        "opensim_reference": str(reference),
+        "spring_generalized_forces_max_abs_N_m": {c: float(np.abs(springs[:, i]).max())
+                                                  for i, c in enumerate(so_coords) if np.any(springs[:, i])},
+        "agreement_with_opensim": agreement,
         "per_muscle": per_muscle,
         "worst_rms_percent_of_peak": max((v["rms_percent_of_peak"] or 0) for v in per_muscle.values()),
         "ten_largest": {m: per_muscle[m]["r"] for m in largest},

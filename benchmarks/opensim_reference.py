@@ -9,7 +9,9 @@ a. default coordinate values and every body's (and offset frame's) ground transf
 b. inverse kinematics (InverseKinematicsTool), coordinates and marker errors per frame;
 c. inverse dynamics (InverseDynamicsTool) with the trial's external loads;
 d. muscle-tendon lengths and moment arms at >= 200 poses spread over the IK trajectory;
-e. static optimisation (AnalyzeTool + StaticOptimization) with the model's reserve actuators;
+e. static optimisation (AnalyzeTool + StaticOptimization) with the model's reserve actuators
+   (those of coordinates no muscle spans rescaled, see ``scale_unspanned_reserves``), converged
+   to 1e-6 (``--so-convergence``; OpenSim's default 1e-4 stops short of the optimum);
 f. wall-clock timings of each step on this machine.
 
 OpenSim is NOT a dependency of the project: run this with the separate virtualenv
@@ -95,8 +97,17 @@ IK_CONSTRAINT_WEIGHT = float("inf")
 LOWPASS_HZ = 6.0
 SO_ACTIVATION_EXPONENT = 2.0
 SO_USE_MUSCLE_PHYSIOLOGY = True
-SO_CONVERGENCE = 1e-4
-SO_MAX_ITERATIONS = 100
+# OpenSim's GUI defaults are convergence 1e-4 and 100 iterations. At 1e-4 Ipopt stops short of
+# the optimum (activations of muscles in no equation end at 0.0104-0.0155 instead of the 0.01
+# floor; small muscles differ by up to 5 % of their peak from the converged solution); with
+# the reserve files as given it cannot go tighter (at 1e-5 'Restoration failed' in 39 of 41
+# Lenhart stance frames), because reserves of optimal force 1 that carry hundreds of newtons
+# (pelvis_ty) make the problem badly scaled. Rescaling the reserves of coordinates no muscle
+# spans (their forces are fixed by equilibrium alone, see scale_unspanned_reserves) lets
+# Ipopt converge to 1e-6 at every frame.
+SO_CONVERGENCE = 1e-6
+SO_MAX_ITERATIONS = 1000
+SO_UNSPANNED_RESERVE_OPTIMAL_FORCE = 1000.0
 N_POSES = 201
 N_SCREEN_POSES = 9
 SO_VIOLATION_FLAG = 1e-4  # constraint violations above this are listed in the summary
@@ -457,8 +468,33 @@ def muscle_geometry(model_path: Path, times, q, coord_names, locked):
     )
 
 
+def scale_unspanned_reserves(src: Path, dst: Path, spanned: set[str], optimal_force: float) -> dict:
+    """Copy a reserve ForceSet file, setting ``optimal_force`` of every CoordinateActuator whose
+    coordinate no muscle spans (not in ``spanned``) to ``optimal_force``.
+
+    Such a reserve is alone in its equilibrium equation, so its generalised force is fixed
+    (= the ID force) whatever its optimal force, and the muscles' solution is unchanged; only
+    the problem's scaling changes (pelvis_ty's reserve of optimal force 1 carries the body weight
+    when no foot is on a plate, a control of ~800 in a problem whose muscle controls are <= 1)."""
+    tree = ET.parse(src)
+    changed = {}
+    for ca in tree.getroot().iter("CoordinateActuator"):
+        coord = (ca.findtext("coordinate") or "").strip()
+        if not coord or coord in spanned:
+            continue
+        el = ca.find("optimal_force")
+        if el is None:
+            el = ET.SubElement(ca, "optimal_force")
+        old_val = float(el.text) if el.text and el.text.strip() else 1.0
+        el.text = repr(float(optimal_force))
+        changed[ca.get("name")] = {"coordinate": coord, "from": old_val, "to": float(optimal_force)}
+    tree.write(dst, encoding="UTF-8", xml_declaration=True)
+    return changed
+
+
 def run_so(model_path: Path, reserves: Path, ik_mot: Path, ext_loads: Path, workdir: Path,
-           t0: float, t1: float):
+           t0: float, t1: float, convergence: float = SO_CONVERGENCE,
+           max_iterations: int = SO_MAX_ITERATIONS):
     at = osim.AnalyzeTool()
     at.setName("so")
     at.setModelFilename(str(model_path))
@@ -482,8 +518,8 @@ def run_so(model_path: Path, reserves: Path, ik_mot: Path, ext_loads: Path, work
     so.setUseModelForceSet(True)
     so.setActivationExponent(SO_ACTIVATION_EXPONENT)
     so.setUseMusclePhysiology(SO_USE_MUSCLE_PHYSIOLOGY)
-    so.setConvergenceCriterion(SO_CONVERGENCE)
-    so.setMaxIterations(SO_MAX_ITERATIONS)
+    so.setConvergenceCriterion(convergence)
+    so.setMaxIterations(max_iterations)
     at.getAnalysisSet().cloneAndAppend(so)
     setup = workdir / "so_setup.xml"
     at.printToXML(str(setup))
@@ -532,6 +568,16 @@ def main(argv=None):
     ap.add_argument("--so-end", type=float, default=None,
                     help="end time of static optimisation (default: end of ID range)")
     ap.add_argument("--skip-so", action="store_true", help="skip static optimisation")
+    ap.add_argument("--so-convergence", type=float, default=SO_CONVERGENCE,
+                    help=f"StaticOptimization convergence criterion (default {SO_CONVERGENCE:g})")
+    ap.add_argument("--so-unspanned-reserve-optimal-force", type=float,
+                    default=SO_UNSPANNED_RESERVE_OPTIMAL_FORCE,
+                    help="optimal force given to the reserves of coordinates that no muscle spans "
+                         f"(default {SO_UNSPANNED_RESERVE_OPTIMAL_FORCE:g}; 0 keeps the reserve "
+                         "file's values); rescales OpenSim's optimisation problem, not its muscle "
+                         "solution")
+    ap.add_argument("--so-max-iterations", type=int, default=SO_MAX_ITERATIONS,
+                    help=f"StaticOptimization max iterations (default {SO_MAX_ITERATIONS})")
     args = ap.parse_args(argv)
 
     cfg = {k: DATA / v for k, v in MODELS[args.model].items()}
@@ -873,12 +919,18 @@ def main(argv=None):
     if not args.skip_so:
         so_t0 = id_t0 if args.so_start is None else max(id_t0, args.so_start)
         so_t1 = id_t1 if args.so_end is None else min(id_t1, args.so_end)
+        reserves_file, reserve_changes = cfg["reserves"], {}
+        if args.so_unspanned_reserve_optimal_force and args.so_unspanned_reserve_optimal_force > 0:
+            spanned = {free[k] for k in np.flatnonzero(mg["mask"].any(axis=0))}
+            reserves_file = workdir / f"{cfg['reserves'].stem}_unspanned_scaled.xml"
+            reserve_changes = scale_unspanned_reserves(cfg["reserves"], reserves_file, spanned,
+                                                       args.so_unspanned_reserve_optimal_force)
         load["so"] = os.getloadavg()[0]
         lp = log.start("so")
         err = None
         try:
-            t_so = run_so(model_so, cfg["reserves"], workdir / "ik.mot", ext_loads, workdir,
-                          so_t0, so_t1)
+            t_so = run_so(model_so, reserves_file, workdir / "ik.mot", ext_loads, workdir,
+                          so_t0, so_t1, args.so_convergence, args.so_max_iterations)
         except Exception as exc:  # record and continue: failures are results here
             t_so, err = float("nan"), f"{type(exc).__name__}: {exc}"
             summary["failures"].append(f"static optimisation raised {err}")
@@ -892,12 +944,27 @@ def main(argv=None):
                                 args.so_end is None else "limited by --so-start/--so-end",
             "activation_exponent": SO_ACTIVATION_EXPONENT,
             "use_muscle_physiology": SO_USE_MUSCLE_PHYSIOLOGY,
-            "optimizer_convergence_criterion": SO_CONVERGENCE,
-            "optimizer_max_iterations": SO_MAX_ITERATIONS,
+            "optimizer_convergence_criterion": args.so_convergence,
+            "optimizer_max_iterations": args.so_max_iterations,
+            "optimizer_settings_note": "StaticOptimization convergence_criterion (Ipopt tol) and "
+                                       "max_iterations, set with --so-convergence / "
+                                       "--so-max-iterations (OpenSim GUI defaults 1e-4 and 100, "
+                                       "which stop short of the optimum; see SO_CONVERGENCE "
+                                       "in the script)",
             "step_interval": 1,
             "solve_for_equilibrium_for_auxiliary_states": False,
             "lowpass_cutoff_frequency_for_coordinates_hz": LOWPASS_HZ,
             "reserve_actuators": cfg["reserves"].name,
+            "reserve_actuators_file_used": reserves_file.name,
+            "unspanned_reserve_optimal_force": (args.so_unspanned_reserve_optimal_force
+                                                if reserve_changes else None),
+            "unspanned_reserves_changed": reserve_changes,
+            "unspanned_reserve_note": "reserves of coordinates no muscle spans are alone in their "
+                                      "equations: their generalised force equals the ID force "
+                                      "whatever their optimal force, so changing it rescales "
+                                      "OpenSim's problem (Ipopt) without changing the muscle "
+                                      "solution; so_reserve_forces are comparable, "
+                                      "so_reserve_controls of these reserves scale with it",
             "replace_force_set": False,
             "ligaments": f"removed ({ed_so['removed'].get(LIGAMENT_ELEMENT, 0)} "
                          f"{LIGAMENT_ELEMENT})",

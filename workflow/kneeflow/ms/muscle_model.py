@@ -80,8 +80,8 @@ __all__ = [
     "millard_force_velocity_curve", "millard_fiber_force_length_curve",
     "thelen_active_force_length", "thelen_passive_force_length", "thelen_force_velocity",
     "FiberKinematics", "fiber_kinematics", "RigidTendonMuscles", "force_coefficients",
-    "muscle_volumes", "MILLARD_DEFAULTS", "THELEN_DEFAULTS", "SUPPORTED_TYPES",
-    "DEFAULT_SPECIFIC_TENSION",
+    "muscle_volumes", "activation_bounds", "lengthening_speeds", "MILLARD_DEFAULTS", "THELEN_DEFAULTS", "SUPPORTED_TYPES",
+    "DEFAULT_SPECIFIC_TENSION", "DEFAULT_MIN_CONTROL",
 ]
 
 _EPS = float(np.finfo(float).eps)
@@ -109,6 +109,10 @@ _MIN_NONZERO_DAMPING = 0.001       # Millard2012EquilibriumMuscle MIN_NONZERO_DA
 SUPPORTED_TYPES = ("Millard2012EquilibriumMuscle", "Millard2012AccelerationMuscle",
                    "Thelen2003Muscle")
 DEFAULT_SPECIFIC_TENSION = 0.6e6   # Pa (60 N/cm^2), as in COMAK's volume-weighted cost
+# Default ``min_control`` when the .osim leaves it out: OpenSim 4.6's constructors of
+# Millard2012EquilibriumMuscle and Thelen2003Muscle set it to 0.01 (their minimum_activation
+# default), every other actuator keeps Actuator's 0 (checked with ``opensim.<Class>().getMinControl()``).
+DEFAULT_MIN_CONTROL = {"Millard2012EquilibriumMuscle": 0.01, "Thelen2003Muscle": 0.01}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -739,3 +743,50 @@ def muscle_volumes(max_isometric_force, optimal_fiber_length,
     if not specific_tension > 0:
         raise InputError(None, "specific_tension", "a positive stress in Pa", repr(specific_tension))
     return np.asarray(max_isometric_force, float) * np.asarray(optimal_fiber_length, float) / specific_tension
+
+
+def activation_bounds(muscles, source=None) -> np.ndarray:
+    """(m, 2) activation bounds [min_control, max_control] of ``muscles`` as OpenSim 4.6 uses them
+    (``StaticOptimizationTarget`` bounds each activation by the actuator's min/max control).
+
+    A ``min_control`` missing from the .osim is NOT 0 for every muscle: the constructors of
+    ``Millard2012EquilibriumMuscle`` and ``Thelen2003Muscle`` set it to 0.01
+    (:data:`DEFAULT_MIN_CONTROL`), other types keep 0; ``max_control`` defaults to 1. OpenSim
+    rejects (``initSystem`` throws) a Millard or Thelen muscle whose ``min_control`` is below its
+    ``minimum_activation``; that is reported here as an :class:`InputError` too."""
+    if isinstance(muscles, Mapping):
+        muscles = list(muscles.values())
+    out = []
+    for m in muscles:
+        props = getattr(m, "properties", {}) or {}
+        where = f"muscle '{m.name}'"
+        lo = _number(m, "min_control", DEFAULT_MIN_CONTROL.get(m.type, 0.0), where)
+        hi = _number(m, "max_control", 1.0, where)
+        if m.type in DEFAULT_MIN_CONTROL and "minimum_activation" in props:
+            amin = _number(m, "minimum_activation", 0.01, where)
+            if lo < amin:
+                raise InputError(source, f"{where}/min_control", f"a value >= minimum_activation ({amin:g}) "
+                                 "(OpenSim: 'Minimum control cannot be less than minimum activation')", f"{lo:g}")
+        if not lo <= hi:
+            raise InputError(source, f"{where}/min_control", f"a value <= max_control ({hi:g})", f"{lo:g}")
+        out.append((lo, hi))
+    return np.array(out, dtype=float).reshape(-1, 2)
+
+
+def lengthening_speeds(moment_arms, qdot, source=None) -> np.ndarray:
+    """(n, m) muscle-tendon lengthening speeds dl/dt = -sum_c r_mc qdot_c [m/s] from moment arms
+    ``moment_arms`` (n, m, c) (OpenSim's sign, r = -dl/dq) and generalised speeds ``qdot`` (n, c)
+    of the same c coordinates, which must include every unlocked coordinate the muscles span.
+
+    This is what OpenSim's ``GeometryPath::getLengtheningSpeed`` gives (the path length's time
+    derivative at the state) and what ``StaticOptimization`` feeds the force-velocity curve.
+    Prefer it to finite differences of the lengths over frames: a path whose wrapping or
+    conditional path points switch between frames has a length jump (e.g. DM's gracilis, 12.5 mm
+    in one 1/120 s frame), which a finite difference turns into a spurious 0.8 m/s speed."""
+    r = np.asarray(moment_arms, float)
+    qd = np.asarray(qdot, float)
+    if r.ndim != 3:
+        raise InputError(source, "moment_arms", "an array (n_frames, n_muscles, n_coordinates)", str(r.shape))
+    if qd.shape != (r.shape[0], r.shape[2]):
+        raise InputError(source, "qdot", f"an array {(r.shape[0], r.shape[2])}", str(qd.shape))
+    return -np.einsum("nmc,nc->nm", r, qd)

@@ -12,6 +12,8 @@ rigid-tendon active gain and P the passive force of each muscle (N, along the te
 dynamics and R_c the optimal force of the reserve actuator of coordinate c (its generalised force
 is R_c e_c, N m or N). This is OpenSim's ``StaticOptimization`` with ``use_muscle_physiology`` and
 activation exponent 2, its reserve ``CoordinateActuator``s penalised like muscles (weight 1).
+OpenSim keeps the model's other forces in these equations: pass ``tau`` minus their generalised
+forces (``coordinate_spring_forces`` for ``SpringGeneralizedForce`` springs/dampers).
 Volume weighting (COMAK, Lenhart/Smith et al.): w_m proportional to the muscle volume
 V_m = F_max l_opt / sigma, normalised to mean 1 so the scale of the reserve weight is unchanged.
 
@@ -37,7 +39,7 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 
-__all__ = ["SOResult", "solve_static_optimization", "volume_weights"]
+__all__ = ["SOResult", "solve_static_optimization", "volume_weights", "coordinate_spring_forces"]
 
 
 @dataclass
@@ -97,6 +99,48 @@ def volume_weights(muscle_volumes) -> np.ndarray:
     """Activation weights proportional to muscle volume, normalised to mean 1."""
     v = np.asarray(muscle_volumes, float)
     return v / v.mean()
+
+
+def coordinate_spring_forces(forces, coordinate_names, q, qdot, source=None):
+    """Generalised forces (n, c) [N m or N] of the model's ``SpringGeneralizedForce`` elements on
+    the coordinates ``coordinate_names`` at coordinates ``q`` and speeds ``qdot`` (n, c, same
+    columns): ``-stiffness (q - rest_length) - viscosity qdot`` (OpenSim's
+    ``SpringGeneralizedForce::computeForceMagnitude``).
+
+    OpenSim's ``StaticOptimization`` applies every force of the model's force set that is not an
+    optimised actuator (only the muscles' and reserves' forces are replaced by the optimisation
+    variables), so these springs and dampers are part of its equilibrium equations: the
+    muscles and reserves must supply ``tau_ID - spring``, with ``tau_ID`` from inverse dynamics
+    without model forces. (Lenhart 2015's ``knee_flex_r`` damper, 0.1 N m s/rad, adds up to
+    0.8 N m in gait.) ``forces`` is ``OsimModel.forces`` (name -> record with ``type`` and
+    ``properties``); elements with ``appliesForce`` false, or on other coordinates, are skipped."""
+    q = np.asarray(q, float)
+    qd = np.asarray(qdot, float)
+    names = list(coordinate_names)
+    if q.ndim != 2 or q.shape[1] != len(names) or qd.shape != q.shape:
+        raise InputError(source, "q/qdot", f"arrays (n_frames, {len(names)})", f"{q.shape}, {qd.shape}")
+    out = np.zeros_like(q)
+    records = forces.values() if hasattr(forces, "values") else forces
+    for rec in records:
+        if getattr(rec, "type", None) != "SpringGeneralizedForce":
+            continue
+        props = getattr(rec, "properties", {}) or {}
+        if props.get("appliesForce", True) is False:
+            continue
+        coord = props.get("coordinate")
+        if coord not in names:
+            continue
+        vals = []
+        for key in ("stiffness", "rest_length", "viscosity"):
+            v = props.get(key, 0.0)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
+                    or not np.isfinite(v):
+                raise InputError(source, f"SpringGeneralizedForce '{rec.name}'/{key}", "a finite number", repr(v))
+            vals.append(float(v))
+        k, rest, c = vals
+        j = names.index(coord)
+        out[:, j] += -k * (q[:, j] - rest) - c * qd[:, j]
+    return out
 
 
 def _as_array(x, name, shape, source, allow_nan=False):
