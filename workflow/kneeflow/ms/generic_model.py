@@ -395,6 +395,11 @@ class _Builder:
 
         muscles = {}
         base_props = dict(_MUSCLE_DEFAULTS["Millard2012EquilibriumMuscle"])
+        # activations bounded by [0, 1] in static optimisation (Anderson & Pandy 2001), written
+        # explicitly: OpenSim's Millard default floor is min_control = minimum_activation = 0.01
+        # (a zero minimum activation needs fibre damping, kept at Millard's 0.1)
+        base_props.update({"min_control": 0.0, "max_control": 1.0, "minimum_activation": 0.0,
+                           "fiber_damping": 0.1})
         for name, mu in spec["muscles"].items():
             where = f"muscles/{name}"
             muscles[name] = Muscle(

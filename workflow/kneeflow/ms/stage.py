@@ -98,7 +98,7 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
     """IK, ID, muscle-tendon geometry and static optimisation of one trial."""
     from .inverse_dynamics import inverse_dynamics
     from .inverse_kinematics import solve_ik
-    from .muscle_model import RigidTendonMuscles, muscle_volumes
+    from .muscle_model import RigidTendonMuscles, activation_bounds, lengthening_speeds, muscle_volumes
     from .paths import moment_arms, muscle_tendon_lengths
     from .static_optimization import solve_static_optimization
 
@@ -126,8 +126,13 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
     q = dynamics.q
     log.info("muscle-tendon lengths and moment arms: %d muscles x %d coordinates", len(names), len(geometry_coords))
     lengths = muscle_tendon_lengths(model, q)
-    velocities = np.gradient(lengths, dynamics.time_s, axis=0)
     arms, _mask = moment_arms(model, q, coordinate_names=geometry_coords)
+    # lengthening speeds from the moment arms and coordinate speeds (OpenSim's
+    # GeometryPath::getLengtheningSpeed), not finite differences of lengths that jump where a
+    # wrap switches sides. Moment arms about an independent coordinate already include the motion
+    # of the coordinates coupled to it, so only the independent (SO) coordinates are summed.
+    qdot = np.stack([dynamics.qdot[:, dynamics.coordinate_names.index(c)] for c in so_coords], axis=1)
+    velocities = lengthening_speeds(arms[:, :, : len(so_coords)], qdot)
     tau = np.stack([dynamics.column(c) for c in geometry_coords], axis=1)
     if coupling is not None and driver in so_coords:
         # constraint-consistent knee-flexion equation along the coupled motion (module notes)
@@ -153,7 +158,7 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
     log.info("static optimisation: %d frames (OSQP)", len(q))
     so = solve_static_optimization(arms, gain, passive, tau, reserve, reserve_weight=settings.reserve_weight,
                                    volume_weighted=settings.volume_weighted, muscle_volumes=volumes,
-                                   activation_bounds=activation_bounds(model.muscles.values()))
+                                   activation_bounds=activation_bounds(model.muscles.values(), source=model.path))
     timings["so_s"] = time.perf_counter() - t0
 
     reaction = None
@@ -195,12 +200,6 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
             "frames_with_liftoff": int(np.count_nonzero(reaction.liftoff))}
     return MSResult(ik, dynamics, so, so_coords, names,
                     coupling.source if coupling is not None else "default", coupling, qc, reaction)
-
-
-def activation_bounds(muscles) -> np.ndarray:
-    """(m, 2) activation bounds from each muscle's ``min_control``/``max_control`` (OpenSim defaults 0, 1)."""
-    return np.array([[float(m.properties.get("min_control", 0.0)), float(m.properties.get("max_control", 1.0))]
-                     for m in muscles])
 
 
 def _residual_summary(dynamics) -> dict:
