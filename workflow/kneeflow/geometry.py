@@ -181,6 +181,43 @@ class SignedDistanceGrid:
         values[near] = np.clip(query.signed_distance(nodes[near]), -self.band_m, self.band_m)
         self.values_m = values.reshape(self.shape)
 
+    @classmethod
+    def cached(cls, mesh: trimesh.Trimesh, cache_dir=None, **kwargs) -> "SignedDistanceGrid":
+        """The grid of ``mesh`` from an on-disk cache keyed by the mesh and settings (built and
+        stored on a miss). ``cache_dir``: default ``$KNEEFLOW_CACHE`` or ``~/.cache/kneeflow``."""
+        import hashlib
+        import os
+        from pathlib import Path
+
+        folder = Path(cache_dir or os.environ.get("KNEEFLOW_CACHE") or Path.home() / ".cache" / "kneeflow")
+        digest = hashlib.sha256()
+        digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+        digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+        digest.update(repr(sorted(kwargs.items())).encode())
+        path = folder / f"sdf-{digest.hexdigest()[:24]}.npz"
+        if path.is_file():
+            try:
+                data = np.load(path)
+                grid = cls.__new__(cls)
+                grid.values_m = data["values_m"]
+                grid.origin_m = data["origin_m"]
+                grid.spacing_m = float(data["spacing_m"])
+                grid.band_m = float(data["band_m"])
+                grid.shape = tuple(int(v) for v in grid.values_m.shape)
+                return grid
+            except (OSError, KeyError, ValueError):
+                pass  # unreadable cache entry: rebuild
+        grid = cls(mesh, **kwargs)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.stem}-{os.getpid()}.npz")
+            np.savez(tmp, values_m=grid.values_m, origin_m=grid.origin_m, spacing_m=grid.spacing_m,
+                     band_m=grid.band_m)
+            os.replace(tmp, path)
+        except OSError:
+            pass  # a read-only cache is not an error
+        return grid
+
     def __call__(self, points: np.ndarray, gradient: bool = False):
         """Signed distance (m) at each point (n, 3), in the mesh frame; with ``gradient`` also d/dx (n, 3)."""
         points = np.asarray(points, dtype=float)

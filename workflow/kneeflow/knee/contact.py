@@ -125,7 +125,7 @@ class ElasticFoundationContact:
         self.areas_m2 = np.asarray(casting.area_faces)
         # a trimesh is sampled once; anything else is used as a signed distance function
         # ``target(points) -> distances`` (a SignedDistanceGrid, or an analytic one in tests)
-        self.target = SignedDistanceGrid(target, spacing_m=grid_spacing_m) \
+        self.target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m) \
             if isinstance(target, trimesh.Trimesh) else target
         self.layers = [casting_layer] + ([target_layer] if target_layer is not None else [])
 

@@ -90,6 +90,7 @@ class KneeModel:
     fast_poses: object = None              # KneePoses (set by finalize)
     fast_ligaments: object = None          # KneePathLengths
     fast_muscles: object = None
+    validation: dict = field(default_factory=dict)
 
     def finalize(self) -> "KneeModel":
         """Prepare the batched pose and path evaluators (after changing strands, muscles or posture)."""
@@ -245,13 +246,17 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
             split = cast_mesh.triangles_center.mean(axis=0)
         contacts.append(ContactPair(name, cast.body, target.body, cast.transform, target.transform,
                                     pair_model, lateral, split))
-    return KneeModel(
+    knee = KneeModel(
         osim=osim, side=side, flexion=flexion, tibiofemoral=list(tfj.coordinates[1:]),
         patellofemoral=list(pfj.coordinates), femur=femur, tibia=tibia, patella=patella,
         strands=strands, ligament_paths=ligament_paths, muscles=list(muscles), muscle_paths=muscle_paths,
         muscle_model=muscle_model, contacts=contacts, femur_frame=tfj.parent_offset,
         tibia_frame=tfj.child_offset, patella_frame=pfj.child_offset, posture=dict(posture or {}),
         gravity_bodies=sorted(distal), source=str(path)).finalize()
+    from .validate import check_contact_geometry, check_ligament_attachments
+    knee.validation = {"contact": check_contact_geometry(knee),
+                       "ligament_attachments": check_ligament_attachments(knee, folders)}
+    return knee
 
 
 def _distal_bodies(model: OsimModel, body: str) -> set[str]:

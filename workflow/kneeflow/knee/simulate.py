@@ -15,6 +15,7 @@ import numpy as np
 
 from .equilibrium import EquilibriumError, EquilibriumSettings, KneeLoads, KneeState, solve_equilibrium
 from .model import KneeModel
+from .validate import check_flexion_range
 
 log = logging.getLogger("kneeflow.knee")
 
@@ -71,6 +72,7 @@ def passive_flexion(knee: KneeModel, max_flexion_deg: float, step_deg: float = 2
     if not (-20 <= min_flexion_deg < max_flexion_deg <= 160):
         raise ValueError(f"flexion range must lie within -20..160 deg, got {min_flexion_deg}..{max_flexion_deg}")
     angles = np.arange(min_flexion_deg, max_flexion_deg + 1e-9, step_deg)
+    check_flexion_range(knee, np.deg2rad(angles))
     loads = KneeLoads(muscle_activation={m: activation for m in knee.muscles}, gravity=gravity)
     return _solve_sequence(knee, "passive_flexion", np.deg2rad(angles), [loads] * len(angles),
                            [{"flexion_deg": float(a)} for a in angles], settings or EquilibriumSettings())
@@ -90,6 +92,7 @@ def laxity_test(knee: KneeModel, test: str, flexion_deg: float, loads_sweep, act
     if test not in LAXITY_TESTS:
         raise ValueError(f"unknown laxity test {test!r}; expected one of {', '.join(LAXITY_TESTS)}")
     kind, axis, unit = LAXITY_TESTS[test]
+    check_flexion_range(knee, np.deg2rad(flexion_deg))
     sign = 1.0 if knee.side == "right" or test == "anterior_drawer" else -1.0
     frames, labels = [], []
     for value in loads_sweep:

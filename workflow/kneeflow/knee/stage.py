@@ -145,6 +145,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
         "residual_units": "N for translational, N m for rotational coordinates",
         "seconds_per_frame": result.seconds,
         "model_build_s": build_s,
+        "input_checks": knee.validation,
         "equilibrium_settings": {k: getattr(eq, k) for k in eq.__dataclass_fields__},
         "activation": activation,
         "pressure_frames": [int(f) for f in frames],
