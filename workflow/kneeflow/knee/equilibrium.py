@@ -33,7 +33,10 @@ import numpy as np
 from ..ms.kinematics import rigid_inverse
 from .model import KneeModel
 
+import logging
 import os
+
+log = logging.getLogger("kneeflow.knee")
 _DEBUG = bool(os.environ.get("KNEEFLOW_DEBUG_EQUILIBRIUM"))
 GRAVITY_M_S2 = np.array([0.0, -9.80665, 0.0])
 
@@ -71,12 +74,13 @@ class EquilibriumSettings:
     max_iterations: int = 60
     force_tol_n: float = 0.1
     moment_tol_nm: float = 0.005
-    step: float = 1e-5              # finite-difference step (rad or m)
+    step: float = 1e-4              # finite-difference step (rad or m); wrap solvers leave ~1e-9 m of noise in lengths
     max_step_rad: float = np.deg2rad(2.0)
     max_step_m: float = 1.0e-3
     characteristic_length_m: float = 0.03   # converts moments to forces in the residual norm
     path_derivative: str = "central"        # dL/dq: "central" differences or "virtual_work" (OpenSim moment arms)
-    energy_tolerance: float = 1e-7          # relative energy rise accepted when the residual falls
+    energy_tolerance: float = 1e-5          # relative energy rise accepted when the residual falls
+    fallback_virtual_work: bool = True      # finish a stalled central-difference solve with moment arms
 
 
 @dataclass
@@ -354,6 +358,15 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             break
     state.iterations = done
     state.converged = ev.converged(g)
+    if not state.converged and settings.path_derivative == "central" and settings.fallback_virtual_work:
+        # central differences of wrapping paths are noisy where a wrap switches: finish with
+        # OpenSim's virtual-work moment arms (smooth, slower) from where the solve stopped
+        from dataclasses import replace
+        log.info("equilibrium at %.2f deg stalled at residual %.3g: continuing with virtual-work moment arms",
+                 np.rad2deg(flexion_rad), float(np.max(np.abs(g))))
+        state = solve_equilibrium(knee, flexion_rad, q, loads, replace(settings, path_derivative="virtual_work"),
+                                  raise_on_failure=False)
+        g = state.residual
     if not state.converged and raise_on_failure:
         worst = int(np.argmax(np.abs(g) / np.where(ev.rotational, settings.moment_tol_nm, settings.force_tol_n)))
         raise EquilibriumError(
