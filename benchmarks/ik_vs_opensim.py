@@ -91,6 +91,31 @@ def _std_errors(model, res, frames):
     return np.median(np.array(out), axis=0), chain
 
 
+ARM_BODIES = ("humerus", "ulna", "radius", "hand")
+TIKHONOV_CHECK = 1e-3
+
+
+def _optimality(model, res, q_full, frames, chain):
+    """Projected gradient of the marker objective sum w |x(q) - m|^2 (m^2/rad or m^2/m) at the
+    poses ``q_full`` (full coordinate rows) of the sampled frames, per free coordinate
+    (components pushing against an active bound set to 0): zero at a converged optimum."""
+    free_idx = [res.coordinate_names.index(n) for n in res.free_coordinates]
+    lo = np.array([model.coordinates[n].range[0] for n in res.free_coordinates])
+    hi = np.array([model.coordinates[n].range[1] for n in res.free_coordinates])
+    w = np.array([res.weights[n] for n in res.marker_names])
+    out = []
+    for i in frames:
+        valid = np.isfinite(res.marker_error[i])
+        x = q_full[i, free_idx]
+        X, J = chain.evaluate(x)
+        r = (X[valid] - res.measured_positions[i, valid]) * w[valid, None]
+        g = 2.0 * np.einsum("mk,mkj->j", r, J[valid])
+        g[(x <= lo + 1e-9) & (g > 0)] = 0.0
+        g[(x >= hi - 1e-9) & (g < 0)] = 0.0
+        out.append(np.abs(g))
+    return np.median(np.array(out), axis=0)
+
+
 def compare(key: str, wait_s: float = 0.0) -> dict:
     npz, js = RESULTS / f"opensim_{key}.npz", RESULTS / f"opensim_{key}.json"
     if not _wait_for([npz, js], wait_s):
@@ -156,6 +181,34 @@ def compare(key: str, wait_s: float = 0.0) -> dict:
     cost_ours = np.nansum(w * res.marker_error ** 2, axis=1)
     reported = np.asarray(ref["ik_total_squared_error"])
 
+    # where the solutions differ most (arms): marker errors of the arm markers and first-order
+    # optimality (objective gradient) of both solutions
+    arm = np.array([any(b in model.markers[m].body for b in ARM_BODIES) for m in res.marker_names])
+    with np.errstate(invalid="ignore"):
+        arm_ours = np.sqrt(np.nanmean(res.marker_error[:, arm] ** 2, axis=1))
+        arm_ref = np.sqrt(np.nanmean(d_o[:, arm] ** 2, axis=1))
+    sampled = range(0, n, SE_EVERY)
+    g_ours = _optimality(model, res, res.q, sampled, chain)
+    g_ref = _optimality(model, res, qo, sampled, chain)
+    for c, go, gr in zip(res.free_coordinates, g_ours, g_ref):
+        if c in per_coord:
+            per_coord[c]["objective_gradient_m2_per_unit"] = {"kneeflow_median": float(go), "opensim_median": float(gr)}
+    rot_free = [k for k, c in enumerate(res.free_coordinates) if model.coordinates[c].motion_type == "rotational"]
+
+    # sensitivity: a Tikhonov term towards the previous frame (keeps weakly determined
+    # coordinates where they were, as an early-stopping solver would) does not reproduce OpenSim
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        res_t = solve_ik(model, trial, weights=weights, locked=locked, lock_knee_secondary=False,
+                         time_range=(t0, t1), allow_missing_markers=True, tikhonov=TIKHONOV_CHECK)
+    worst_t = []
+    for j, c in enumerate(names_ref):
+        if per_coord.get(c, {}).get("status") == "observable" and per_coord[c]["unit"] == "deg":
+            dd = (res_t.coordinate(c) - q_ref[:, j] + math.pi) % (2 * math.pi) - math.pi
+            worst_t.append((float(np.degrees(np.sqrt(np.mean(dd ** 2)))), c))
+    worst_t.sort(reverse=True)
+    cost_t = np.nansum(w * res_t.marker_error ** 2, axis=1)
+
     # polish: start from OpenSim's pose at sampled frames
     polish = []
     for i in range(0, n, POLISH_EVERY):
@@ -204,12 +257,16 @@ def compare(key: str, wait_s: float = 0.0) -> dict:
             "all_observable_within_target": not failing,
             "pelvis_trunk_legs_max_rms_deg": float(max(lower_body)) if lower_body else None,
             "over_target_explanation": (
-                "the coordinates over target are weakly determined by the markers (standard errors "
-                "of several degrees and more, see per_coordinate); kneeflow's objective is lower than "
-                "OpenSim's at every frame and kneeflow started from OpenSim's pose converges to "
-                "kneeflow's own solution (polish_from_opensim_pose), so the difference is OpenSim "
-                f"stopping early (accuracy {ik.get('accuracy')}) along flat directions, not a "
-                "different optimum") if failing else None,
+                "the coordinates over target (arm rotation, elbow, forearm pronation) are weakly determined "
+                "by the markers (standard errors of several degrees and more, see per_coordinate) but the "
+                "objective is not flat in them: kneeflow's objective is lower than OpenSim's at every frame, "
+                "its arm-marker errors are lower (arm_markers), OpenSim's solution has a non-zero objective "
+                "gradient exactly in those coordinates while kneeflow's is ~0 (first_order_optimality, "
+                "per_coordinate objective_gradient), kneeflow started from OpenSim's pose converges to "
+                "kneeflow's own solution (polish_from_opensim_pose), and anchoring the weak directions to the "
+                "previous frame (tikhonov_check) does not reproduce OpenSim: OpenSim's assembler stops "
+                f"before the optimum (accuracy {ik.get('accuracy')}) along weakly curved directions (it "
+                "even moves neck_ext, which no marker depends on); not a different optimum") if failing else None,
         },
         "objective": {
             "what": "sum of weighted squared marker distances per frame (m^2), both evaluated with kneeflow kinematics",
@@ -229,6 +286,31 @@ def compare(key: str, wait_s: float = 0.0) -> dict:
                                "opensim_mean": float(np.nanmean(ref["ik_marker_error_rms"])),
                                "kneeflow_max": float(np.nanmax(res.marker_rms)),
                                "opensim_max": float(np.nanmax(ref["ik_marker_error_rms"]))},
+        "arm_markers": {
+            "what": "marker errors of the markers on the arms (" + ", ".join(ARM_BODIES) + " bodies), where the "
+                    "coordinates over target are; RMS over those markers per frame, then mean/max over frames (m)",
+            "markers": [m for m, a in zip(res.marker_names, arm) if a],
+            "kneeflow_rms_mean": float(np.nanmean(arm_ours)), "opensim_rms_mean": float(np.nanmean(arm_ref)),
+            "kneeflow_rms_max": float(np.nanmax(arm_ours)), "opensim_rms_max": float(np.nanmax(arm_ref)),
+            "fraction_of_frames_kneeflow_lower_or_equal": float(np.mean(arm_ours <= arm_ref + 1e-9)),
+            "largest_frame_excess_kneeflow_m": float(np.nanmax(arm_ours - arm_ref)),
+        },
+        "first_order_optimality": {
+            "what": "median over every " + str(SE_EVERY) + "th frame of |d objective / d q| (projected on the "
+                    "coordinate ranges; m^2/rad) at each solution; 0 at a converged optimum",
+            "kneeflow_max_over_rotations": float(max(g_ours[k] for k in rot_free)),
+            "opensim_max_over_rotations": float(max(g_ref[k] for k in rot_free)),
+            "opensim_largest": sorted(((float(g_ref[k]), res.free_coordinates[k]) for k in rot_free), reverse=True)[:6],
+        },
+        "tikhonov_check": {
+            "what": f"kneeflow with tikhonov={TIKHONOV_CHECK} m^2/rad^2 (penalty towards the previous frame's "
+                    "pose, first frame towards the model defaults like OpenSim's start): does anchoring the "
+                    "weakly determined coordinates reproduce OpenSim?",
+            "worst_rms_deg": worst_t[:5],
+            "objective_mean": float(np.mean(cost_t)), "objective_mean_without": float(np.mean(cost_ours)),
+            "opensim_objective_mean": float(np.mean(cost_ref)),
+            "fraction_of_frames_objective_above_opensim": float(np.mean(cost_t > cost_ref + 1e-12)),
+        },
         "far_markers_kneeflow": res.flag_far_markers(),
         "timing": {"kneeflow_wall_s": wall, "kneeflow_per_frame_ms": 1e3 * wall / n,
                    "kneeflow_iterations_mean": float(np.mean(res.iterations)),

@@ -73,6 +73,7 @@ __all__ = ["solve_ik", "IKResult", "KinematicChain", "normalize_marker_name", "m
            "knee_secondary_coordinates", "DEFAULT_FAR_MARKER_THRESHOLD_M"]
 
 DEFAULT_FAR_MARKER_THRESHOLD_M = 0.03
+DEFAULT_TIKHONOV = 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -771,7 +772,7 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
              bounds: str | None = "range", frames=None, time_range=None,
              initial: Mapping[str, float] | np.ndarray | None = None, restarts: int = 3,
              solver: str = "lm", xtol: float = 1e-5, ftol: float = 1e-12, gtol: float = 1e-12,
-             max_nfev: int = 200) -> IKResult:
+             max_nfev: int = 200, tikhonov: float = DEFAULT_TIKHONOV) -> IKResult:
     """Per-frame weighted least-squares inverse kinematics (see the module notes).
 
     Parameters
@@ -799,6 +800,12 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
         falls by less than ``ftol`` relatively; ``"trf"``: ``scipy.optimize.least_squares``
         (trust-region reflective; ``xtol``/``ftol``/``gtol`` in scipy's sense), slower.
     max_nfev : residual evaluations per frame at most.
+    tikhonov : weight (m^2 per rad^2, or per m^2) of an optional term ``tikhonov * |q - q_prev|^2``
+        added to the objective, ``q_prev`` the previous frame's solution (first frame: its start
+        pose, i.e. the model defaults, root joint not penalised). Default 0 (off, the plain
+        least-squares optimum). It pins directions the markers leave flat; it does not make the
+        solution follow OpenSim's in weakly determined arm coordinates (benchmarks/ik_vs_opensim.py,
+        ``tikhonov_check``: OpenSim stops before the optimum there). ``cost`` stays the marker term.
 
     Coordinates that move no marker (no marker outboard of their joint, e.g. a head without
     markers) stay at their start values; they are listed in ``unobservable_coordinates``.
@@ -897,7 +904,8 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
         c = model.coordinates[n]
         if bounds == "range" or (bounds == "clamped" and c.clamped):
             lo[k], hi[k] = c.range
-    sqrt_w = np.sqrt(np.array([w[n] for n in used]))
+    w_used = np.array([w[n] for n in used])
+    sqrt_w = np.sqrt(w_used)
     _, J0 = chain.evaluate(np.minimum(np.maximum(np.array([base[n] for n in free], dtype=float), lo), hi))
     unobservable = [n for k, n in enumerate(free) if not np.any(J0[:, :, k])]
     if unobservable:
@@ -916,10 +924,16 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
     ok = np.zeros(n_sel, dtype=bool)
     cost = np.full(n_sel, np.nan)
 
-    def solve_frame(x0, meas, valid, free_mask=None):
+    def solve_frame(x0, meas, valid, free_mask=None, anchor=None, reg=None):
         target = meas[valid]
         sw = sqrt_w[valid][:, None]
         cache = {}
+        if anchor is None or reg is None or not np.any(reg > 0):
+            anchor = None
+        else:
+            sreg = np.sqrt(reg) if free_mask is None else np.sqrt(reg[free_mask])
+            anc = anchor if free_mask is None else anchor[free_mask]
+            Jreg = np.diag(sreg)
 
         def run(xs):
             key = xs.tobytes()
@@ -931,6 +945,10 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
                 Jv = J[valid] * sw[:, :, None]
                 Jv = Jv.reshape(-1, chain.n_free)
                 cache["J"] = Jv if free_mask is None else Jv[:, free_mask]
+                if anchor is not None:
+                    # Tikhonov term: sqrt(lambda) (q - q_anchor), keeps flat directions put
+                    cache["r"] = np.concatenate([cache["r"], sreg * (xs - anc)])
+                    cache["J"] = np.vstack([cache["J"], Jreg])
             return cache
 
         if free_mask is not None:
@@ -974,11 +992,18 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
         candidates = _root_alignment_candidates(model, chain, free, x_default, meas_all[first], present[first],
                                                 lo, hi, max(1, restarts))
     x_prev = x_default
+    reg = np.full(len(free), float(tikhonov)) if tikhonov and tikhonov > 0 else None
     if first < n_sel:
         root_rot = _root_rotation_coordinates(model, free)
+        # first frame: the Tikhonov anchor is the start pose (the model defaults, as OpenSim
+        # starts there), except for the root joint, whose global alignment is free
+        reg0 = None
+        if reg is not None:
+            reg0 = reg.copy()
+            reg0[_root_coordinates(model, free)] = 0.0
         best = None
         for cand in candidates:
-            x, res = solve_frame(cand, meas_all[first], present[first])
+            x, res = solve_frame(cand, meas_all[first], present[first], anchor=cand, reg=reg0)
             norm = float(np.sum(_wrap(x[root_rot]) ** 2))
             if (best is None or res.cost < best[1].cost - 1e-9 * (1 + best[1].cost)
                     or (res.cost <= best[1].cost + 1e-9 * (1 + best[1].cost) and norm < best[2])):
@@ -997,7 +1022,7 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
             continue
         # warm start: the previous solution, linearly extrapolated from the one before
         start = x_prev if x_prev2 is None else clip(2.0 * x_prev - x_prev2)
-        x, res = solve_frame(start, meas_all[i], valid)
+        x, res = solve_frame(start, meas_all[i], valid, anchor=x_prev, reg=reg)
         x_prev2, x_prev = x_prev, x
         Q[i] = chain.full_coordinates(x)
         X = chain.evaluate(x, jacobian=False)
@@ -1008,7 +1033,7 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
         iters[i] = res.njev if res.njev is not None else res.nfev
         nfev[i] = res.nfev
         ok[i] = res.status > 0
-        cost[i] = 2.0 * res.cost
+        cost[i] = float(np.sum((w_used * d ** 2)[valid]))      # marker term only (no Tikhonov term)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.nanmean(err ** 2, axis=1)) if m else np.full(n_sel, np.nan)
         mx = np.nanmax(np.where(np.isfinite(err), err, -np.inf), axis=1)
@@ -1045,6 +1070,17 @@ def _unit_rotation(model: OsimModel, coordinate: str) -> bool:
                 return False
             found = True
     return found
+
+
+def _root_coordinates(model: OsimModel, free: Sequence[str]) -> list[int]:
+    """Indices (in ``free``) of the free coordinates of the joint to ground."""
+    ground = model.ground.name
+    fidx = {n: k for k, n in enumerate(free)}
+    for jname in model.joint_order:
+        j = model.joints[jname]
+        if ground in (j.parent_body, j.child_body):
+            return [fidx[c] for c in j.coordinates if c in fidx]
+    return []
 
 
 def _root_rotation_coordinates(model: OsimModel, free: Sequence[str]) -> list[int]:
