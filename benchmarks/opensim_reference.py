@@ -92,7 +92,7 @@ MODELS = {
 }
 
 # Settings (all recorded in the JSON summary).
-IK_ACCURACY = 1e-5
+IK_ACCURACY = 1e-8  # OpenSim's usual 1e-5 stops short of the optimum (arm coordinates off by up to 12 deg)
 IK_CONSTRAINT_WEIGHT = float("inf")
 LOWPASS_HZ = 6.0
 SO_ACTIVATION_EXPONENT = 2.0
@@ -315,7 +315,7 @@ def default_pose(model_path: Path):
                 body_T=body_T, frame_names=frame_names, frame_T=np.array(frame_T))
 
 
-def run_ik(model_path: Path, trc_path: Path, markers, workdir: Path, t0: float, t1: float):
+def run_ik(model_path: Path, trc_path: Path, markers, workdir: Path, t0: float, t1: float, accuracy: float = None):
     model = osim.Model(str(model_path))
     model.initSystem()
     ik = osim.InverseKinematicsTool()
@@ -324,7 +324,7 @@ def run_ik(model_path: Path, trc_path: Path, markers, workdir: Path, t0: float, 
     ik.setMarkerDataFileName(str(trc_path))
     ik.setStartTime(t0)
     ik.setEndTime(t1)
-    ik.set_accuracy(IK_ACCURACY)
+    ik.set_accuracy(IK_ACCURACY if accuracy is None else accuracy)
     ik.set_constraint_weight(IK_CONSTRAINT_WEIGHT)
     ik.set_report_errors(True)
     ik.set_report_marker_locations(True)
@@ -568,6 +568,8 @@ def main(argv=None):
     ap.add_argument("--so-end", type=float, default=None,
                     help="end time of static optimisation (default: end of ID range)")
     ap.add_argument("--skip-so", action="store_true", help="skip static optimisation")
+    ap.add_argument("--ik-accuracy", type=float, default=IK_ACCURACY,
+                    help=f"InverseKinematicsTool accuracy (default {IK_ACCURACY:g}, OpenSim's usual setting)")
     ap.add_argument("--so-convergence", type=float, default=SO_CONVERGENCE,
                     help=f"StaticOptimization convergence criterion (default {SO_CONVERGENCE:g})")
     ap.add_argument("--so-unspanned-reserve-optimal-force", type=float,
@@ -749,7 +751,7 @@ def main(argv=None):
     load["ik"] = os.getloadavg()[0]
     lp = log.start("ik")
     try:
-        t_ik = run_ik(model_ik, trc_clean, used, workdir, t0, t1)
+        t_ik = run_ik(model_ik, trc_clean, used, workdir, t0, t1, accuracy=args.ik_accuracy)
     finally:
         log.stop()
     ik_t, ik_labels, ik_data = read_sto(workdir / "ik.mot", probe)
@@ -779,7 +781,7 @@ def main(argv=None):
     summary["ik"] = {
         "tool": "InverseKinematicsTool", "trial": cfg["trc"].name,
         "time_range": [t0, t1], "n_frames": int(len(ik_t)), "marker_rate_hz": rate,
-        "accuracy": IK_ACCURACY, "constraint_weight": "inf",
+        "accuracy": args.ik_accuracy, "constraint_weight": "inf",
         "marker_weights": weights,
         "marker_weight_convention": "none found in the data set; weight 1 for every marker",
         "markers_in_model_and_trc": len(in_both),

@@ -97,6 +97,14 @@ def _cmd_ms(args) -> dict:
 def _cmd_knee(args) -> dict:
     from .knee.stage import run_simulation
 
+    if args.knee_command == "assemble":
+        from .knee.assemble import run_assemble
+
+        section = dict(_read_config(args.config).get("knee_assembly", {}))
+        summary = run_assemble(args.meshes, args.landmarks, args.out, ligaments=args.ligaments, side=args.side,
+                               implant=not args.no_implant, config_section=section)
+        return {k: summary[k] for k in summary if k in ("osim", "strands", "bundles", "contacts", "warnings")}
+
     section = dict(_read_config(args.config).get("knee", {}))
     if args.contact:
         section["contact"] = args.contact
@@ -174,6 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     knee = sub.add_parser("knee", help="knee model: passive flexion and laxity simulations (quasi-static)")
     knee_sub = knee.add_subparsers(dest="knee_command", required=True)
+    assemble = knee_sub.add_parser("assemble", help="write a knee .osim from the segmentation's meshes and landmarks")
+    assemble.add_argument("--meshes", required=True, help="segmentation meshes folder (results/<subject>/meshes)")
+    assemble.add_argument("--landmarks", required=True, help="segmentation/landmarks.json")
+    assemble.add_argument("--ligaments", help="ligament table (CSV) or atlas (YAML); default the packaged atlas")
+    assemble.add_argument("--side", default="right", choices=["right", "left"])
+    assemble.add_argument("--no-implant", action="store_true", help="a native knee (no implant components)")
+    assemble.add_argument("--out", required=True, help="output folder: knee.osim, geometry/, assembly.json")
+    assemble.add_argument("--config", help="YAML config; its 'knee_assembly:' section is used")
+    assemble.set_defaults(func=_cmd_knee)
     for name, help_text in (("passive-flexion", "flex the knee from 0 deg, muscles at a low activation, gravity on"),
                             ("laxity", "anterior drawer, varus-valgus or internal-external load sweep at one flexion")):
         cmd = knee_sub.add_parser(name, help=help_text)

@@ -155,7 +155,7 @@ class SignedDistanceGrid:
     mesh's own frame. Node values are exact signed distances (:meth:`SurfaceQuery.signed_distance`)
     clipped to +-``band_m``: nodes farther than the band from the surface hold +-band only
     (contact never needs more). Lookups (:meth:`__call__`) are vectorised and O(1) per point;
-    points outside the grid read +``band_m`` (no contact). Trilinear interpolation of a distance
+    points outside the grid read the nearest grid value plus their distance to the grid. Trilinear interpolation of a distance
     field errs by about spacing^2 / (8 R) for a surface of radius R (0.5 mm, R = 20 mm: 1.6 um).
     """
 
@@ -223,7 +223,11 @@ class SignedDistanceGrid:
         points = np.asarray(points, dtype=float)
         u = (points - self.origin_m) / self.spacing_m
         upper = np.asarray(self.shape) - 1
-        inside = np.all((u >= 0) & (u <= upper), axis=1)
+        # outside the grid: the value at the nearest grid point plus the distance to the grid, so
+        # the field stays continuous across the grid's faces
+        clamped = np.clip(u, 0.0, upper)
+        outside_m = np.linalg.norm(u - clamped, axis=1) * self.spacing_m
+        u = clamped
         i0 = np.clip(np.floor(u).astype(int), 0, upper - 1)
         f = np.clip(u - i0, 0.0, 1.0)
         v = self.values_m
@@ -236,8 +240,7 @@ class SignedDistanceGrid:
         fx, fy, fz = f[:, 0:1, None], f[:, 1:2], f[:, 2]
         cx = c[:, 0] * (1 - fx) + c[:, 1] * fx          # (n, 2, 2) over (y, z)
         cxy = cx[:, 0] * (1 - fy) + cx[:, 1] * fy        # (n, 2) over z
-        value = cxy[:, 0] * (1 - fz) + cxy[:, 1] * fz
-        value = np.where(inside, value, self.band_m)
+        value = cxy[:, 0] * (1 - fz) + cxy[:, 1] * fz + outside_m
         if not gradient:
             return value
         dx = c[:, 1] - c[:, 0]
@@ -247,5 +250,4 @@ class SignedDistanceGrid:
         gy = dy[:, 0] * (1 - fz) + dy[:, 1] * fz
         gz = cxy[:, 1] - cxy[:, 0]
         grad = np.stack([gx, gy, gz], axis=1) / self.spacing_m
-        grad[~inside] = 0.0
         return value, grad

@@ -161,23 +161,15 @@ class ElasticFoundationContact:
     def evaluate(self, casting_to_target: np.ndarray) -> ContactResult:
         """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame).
 
-        Each loaded triangle is pushed along the target's outward normal (the gradient of its
-        distance field) at the triangle centre, so the contact force derives from the potential
-        sum(A * integral p dd) and equilibrium solves see a conservative field.
+        Each loaded triangle is pushed along its own inward normal (-n, fixed in the casting body,
+        as OpenSim-JAM's ``Smith2018ArticularContactForce``). The target's distance-field gradient
+        would make the force exactly conservative, but a trilinear field's gradient jumps across
+        grid cells, and the force with it; the normal keeps the force continuous in the pose.
         """
         points = transform_points(casting_to_target, self.centres_m)
-        depth_m = np.zeros(len(points))
-        direction = -self.normals.copy()
-        distance, gradient = self.target(points, gradient=True)
-        depth_m = -distance
-        loaded = depth_m > 0
-        g = gradient[loaded] @ casting_to_target[:3, :3]      # target frame -> casting frame
-        norm = np.linalg.norm(g, axis=1)
-        ok = norm > 1e-9
-        rows = np.flatnonzero(loaded)[ok]
-        direction[rows] = g[ok] / norm[ok, None]
+        depth_m = -self.target(points)
         pressure = self.pressure(depth_m)
-        force = (pressure * self.areas_m2)[:, None] * direction
+        force = -(pressure * self.areas_m2)[:, None] * self.normals
         return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
                              triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
 

@@ -79,8 +79,9 @@ class EquilibriumSettings:
     max_step_m: float = 1.0e-3
     characteristic_length_m: float = 0.03   # converts moments to forces in the residual norm
     path_derivative: str = "central"        # dL/dq: "central" differences or "virtual_work" (OpenSim moment arms)
-    energy_tolerance: float = 1e-5          # relative energy rise accepted when the residual falls
+    energy_tolerance: float = 1e-3          # relative energy rise accepted when the residual falls
     fallback_virtual_work: bool = True      # finish a stalled central-difference solve with moment arms
+    geometric_stiffness: bool = True        # add sum T d2L/dq2 of the polyline paths to the tangent
 
 
 @dataclass
@@ -99,6 +100,7 @@ class KneeState:
     iterations: int = 0
     converged: bool = False
     energy_j: float = 0.0
+    elastic_energy_j: float = 0.0
 
 
 class _Evaluator:
@@ -116,7 +118,44 @@ class _Evaluator:
         self.reference_tibia = None
         self._masks: dict = {}
         self.posture_q = knee.coordinate_matrix(0.0, knee.default_secondary()[None])[0]
+        self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
+
+    def _geometric_stiffness(self, q: np.ndarray, F: np.ndarray, Fm: np.ndarray) -> np.ndarray:
+        """sum_p T_p d2L_p/dq2 over the polyline paths (exact lengths, cheap): mixed central
+        differences with step ``settings.step`` over all coordinate pairs in one pose batch, its
+        positive semi-definite part. This is what holds e.g. a patella pulled by fixed muscle
+        tensions; wrapping paths are left to the damping."""
+        knee, h = self.knee, self.settings.step
+        polys = [(knee.fast_ligaments, F), (knee.fast_muscles, Fm)]
+        tension = [(fl.polylines, T[fl.poly]) for fl, T in polys if fl.poly and np.any(T[fl.poly] != 0)]
+        n = len(q)
+        if not tension:
+            return np.zeros((n, n))
+        from .fastpaths import secondary_values
+        pairs = [(i, j) for i in range(n) for j in range(i, n)]
+        rows = []
+        for i, j in pairs:
+            for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                r = q.copy()
+                r[i] += si * h
+                r[j] += sj * h
+                rows.append(r)
+        rows = np.array(rows)
+        poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
+                                                 self.flexion, rows), len(rows))
+        K = np.zeros((n, n))
+        for paths, T in tension:
+            L = paths.lengths(poses).reshape(len(pairs), 4, -1)
+            d2 = (L[:, 0] - L[:, 1] - L[:, 2] + L[:, 3]) / (4 * h * h)     # (pairs, n_paths)
+            values = d2 @ T
+            for (i, j), v in zip(pairs, values):
+                K[i, j] += v
+                if i != j:
+                    K[j, i] += v
+        # keep the positive semi-definite part: the Gauss-Newton matrix stays a descent metric
+        w, V = np.linalg.eigh(K)
+        return (V * np.maximum(w, 0.0)) @ V.T
 
     def _lengths_and_arms(self, pathset, Q0: np.ndarray, key: str):
         """Lengths (1, n) and dL/dq (11, n) at one pose: OpenSim's virtual-work moment arms
@@ -176,14 +215,21 @@ class _Evaluator:
         Fm = self.muscle_forces(Lm[0]) if self.fixed_muscle_forces is None else self.fixed_muscle_forces
         g = dL @ F + dLm @ Fm
         from .ligaments import ligament_energy
-        energy = float(ligament_energy(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
-                                       knee.strands.transition_strain).sum()) + float(Fm @ Lm[0])
+        strain_energy = float(ligament_energy(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
+                                              knee.strands.transition_strain).sum())
+        if self.muscle_reference_lengths is None:
+            self.muscle_reference_lengths = Lm[0].copy()
+        # muscle work relative to the solve's start (a constant offset would swamp the tolerance)
+        energy = strain_energy + float(Fm @ (Lm[0] - self.muscle_reference_lengths))
+        elastic_energy = strain_energy
         K = None
         if tangent:
             from .ligaments import ligament_force_derivative
             dF = ligament_force_derivative(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                            knee.strands.transition_strain)
             K = (dL * dF) @ dL.T
+            if self.settings.geometric_stiffness:
+                K += self._geometric_stiffness(q, F, Fm)
         # contact: generalized force from the triangle forces at q, tangent from the perturbed poses
         contacts = {}
         for pair in knee.contacts:
@@ -192,7 +238,9 @@ class _Evaluator:
             X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)     # casting -> target, per row
             result = pair.model.evaluate(X[0])
             contacts[pair.name] = result
-            energy += _contact_energy(pair.model, result)
+            contact_energy = _contact_energy(pair.model, result)
+            energy += contact_energy
+            elastic_energy += contact_energy
             A = (X[1::2] - X[2::2]) / (2 * h)                         # dX/dq_i (11, 4, 4)
             Qc, M = _contact_virtual_work(X[0], A, result)
             g -= Qc
@@ -230,6 +278,7 @@ class _Evaluator:
                           strand_force_n=F, muscle_length_m=Lm[0], muscle_force_n=Fm, contacts=contacts,
                           poses={b: np.array(T[0]) for b, T in poses.items()})
         state.energy_j = energy
+        state.elastic_energy_j = elastic_energy
         return g, K, state
 
     def scaled_norm(self, g: np.ndarray) -> float:
@@ -347,7 +396,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             decrease = state_new.energy_j - state.energy_j
             # wrap surfaces make path lengths (so the energy) jump by ~1e-5 m where a path
             # switches: accept a step that lowers the residual within a small energy tolerance
-            roundoff = settings.energy_tolerance * max(abs(state.energy_j), 1.0)
+            roundoff = settings.energy_tolerance * max(abs(state.elastic_energy_j), 1.0)
             if decrease < -roundoff or (decrease <= roundoff and ev.scaled_norm(g_new) < ev.scaled_norm(g)):
                 q, g, K, state = q + dq, g_new, K_new, state_new
                 mu = max(mu / 4, 1e-9)

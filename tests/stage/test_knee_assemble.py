@@ -1,0 +1,125 @@
+"""Knee assembly (path (a)): segmented meshes + landmarks + ligament atlas -> OpenSim-JAM .osim."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kneeflow.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "results" / "demo"
+MESHES = DEMO / "meshes"
+LANDMARKS = DEMO / "segmentation" / "landmarks.json"
+
+needs_demo = pytest.mark.skipif(not (MESHES / "femoral_component.stl").is_file() or not LANDMARKS.is_file(),
+                                reason="results/demo/meshes and segmentation/landmarks.json absent: run `make run` "
+                                       "(segmentation of the generated demo subject) first")
+
+
+@pytest.fixture(scope="module")
+def assembled(tmp_path_factory):
+    from kneeflow.knee.assemble import run_assemble
+    out = tmp_path_factory.mktemp("assemble") / "knee"
+    summary = run_assemble(MESHES, LANDMARKS, out)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def knee(assembled):
+    from kneeflow.knee.model import knee_from_osim
+    return knee_from_osim(assembled[0] / "knee.osim", contact="ef")
+
+
+@needs_demo
+def test_osim_parses_and_reproduces_ct_pose(assembled):
+    from kneeflow.ms.kinematics import body_transforms
+    from kneeflow.ms.osim import parse_osim
+    out, summary = assembled
+    model = parse_osim(out / "knee.osim", skip_unsupported=False)
+    assert {"femur_r", "tibia_r", "patella_r"} <= set(model.bodies)
+    assert model.joints["knee_r"].coordinates == ["knee_flex_r", "knee_add_r", "knee_rot_r", "knee_tx_r",
+                                                  "knee_ty_r", "knee_tz_r"]
+    assert len(model.joints["pf_r"].coordinates) == 6
+    assert "knee_contact" in model.contact_forces
+    assert {m for m in model.muscles} >= {"vasmed_r", "vaslat_r", "vasint_r", "recfem_r", "semimem_r", "gasmed_r"}
+    bundles = set(summary["bundles"])
+    assert {"MCLs", "MCLd", "LCL", "PCLal", "PCLpm", "PT", "mPFL", "lPFL"} <= bundles
+    assert not bundles & {"ACLam", "ACLpl"}          # TKR: ACL dropped
+    # default pose = CT pose: tibia frame in the femur frame as in the landmarks
+    lm = json.loads(LANDMARKS.read_text())
+    F, T = np.array(lm["femur_frame"]["matrix"]), np.array(lm["tibia_frame"]["matrix"])
+    q = np.array([[c.default_value for c in model.coordinates.values()]])
+    poses = {b: X[0] for b, X in body_transforms(model, q).items()}
+    rel = np.linalg.inv(poses["femur_r"]) @ poses["tibia_r"]
+    assert np.allclose(rel, np.linalg.inv(F) @ T, atol=1e-9)
+    assert json.loads((out / "assembly.json").read_text())["provenance"]["inputs"]["landmarks"]["sha256"]
+
+
+@needs_demo
+def test_knee_loads_and_reference_strains(knee):
+    assert [c.name for c in knee.contacts] == ["knee_contact", "pf_contact"]
+    q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
+    lengths = knee.ligament_paths.lengths(q)[0]
+    import yaml
+    from kneeflow.knee.assemble import ATLAS_PATH
+    atlas = yaml.safe_load(ATLAS_PATH.read_text())
+    for bundle, e in knee.strands.reference_strains(lengths).items():
+        assert e == pytest.approx(atlas["bundles"][bundle]["reference_strain"], abs=1e-9)
+    # GS angles of the default pose equal the coordinates
+    poses = knee.poses(q)
+    gs = knee.grood_suntay(poses)
+    for col, coord in (("tf_flexion_rad", "knee_flex_r"), ("tf_adduction_rad", "knee_add_r"),
+                       ("tf_internal_rotation_rad", "knee_rot_r")):
+        assert gs[col][0] == pytest.approx(knee.osim.coordinates[coord].default_value, abs=1e-9)
+
+
+@needs_demo
+def test_equilibrium_at_ct_pose(knee):
+    from kneeflow.knee.equilibrium import EquilibriumSettings, KneeLoads, solve_equilibrium
+    loads = KneeLoads(muscle_activation={m: 0.02 for m in knee.muscles})
+    state = solve_equilibrium(knee, 0.0, None, loads, EquilibriumSettings(max_iterations=300))
+    assert state.converged
+    assert np.linalg.norm(state.contacts["knee_contact"].force_n) > 0
+
+
+@needs_demo
+def test_passive_flexion_0_30(knee):
+    from kneeflow.knee.equilibrium import EquilibriumSettings
+    from kneeflow.knee.simulate import passive_flexion
+    result = passive_flexion(knee, 30.0, step_deg=15.0, settings=EquilibriumSettings(max_iterations=300))
+    assert all(s.converged for s in result.states)
+    assert all(np.linalg.norm(s.contacts["knee_contact"].force_n) > 0 for s in result.states)
+
+
+@needs_demo
+def test_input_errors(tmp_path):
+    from kneeflow.knee.assemble import assemble_knee
+    with pytest.raises(InputError, match="landmarks"):
+        assemble_knee(MESHES, tmp_path / "none.json", tmp_path / "k.osim")
+    bad = tmp_path / "landmarks.json"
+    bad.write_text(json.dumps({"computed": False, "reason": "missing fibula"}))
+    with pytest.raises(InputError, match="missing fibula"):
+        assemble_knee(MESHES, bad, tmp_path / "k.osim")
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for name in ("femur", "tibia", "patella", "fibula", "tibial_insert"):
+        shutil.copy(MESHES / f"{name}.stl", meshes)
+    with pytest.raises(InputError, match="femoral component"):
+        assemble_knee(meshes, LANDMARKS, tmp_path / "k.osim")
+    with pytest.raises(InputError, match="cartilage"):
+        assemble_knee(MESHES, LANDMARKS, tmp_path / "k.osim", implant=False)
+    # an open tibia (a few faces removed) cannot give a mass
+    import trimesh
+    shutil.copy(MESHES / "femoral_component.stl", meshes)
+    tib = trimesh.load(MESHES / "tibia.stl")
+    keep = np.ones(len(tib.faces), bool)
+    keep[np.argsort(tib.triangles_center[:, 2])[:400]] = False
+    tib.update_faces(keep)
+    tib.export(meshes / "tibia.stl")
+    with pytest.raises(InputError, match="watertight|closed"):
+        assemble_knee(meshes, LANDMARKS, tmp_path / "k.osim")
