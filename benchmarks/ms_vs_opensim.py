@@ -46,6 +46,50 @@ MODELS = {
 LIMITS = {"force_rms_percent_of_peak": 5.0, "r_ten_largest": 0.98, "speedup_per_frame": 30.0}
 
 
+def chain_summary(model_key: str) -> dict:
+    """The stage's other figures against OpenSim for this model, from the benchmarks that measure
+    them (path lengths and moment arms, IK, ID, whole-stage time), so this JSON holds the whole
+    acceptance list. A missing file is reported as such (run that benchmark first)."""
+    results = REPO / "benchmarks" / "results"
+
+    def load(name):
+        path = results / name
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    out = {}
+    paths = load("paths_vs_opensim.json")
+    m = (paths or {}).get("models", {}).get(model_key)
+    if m and m.get("status") == "compared":
+        lengths = m["lengths"]["per_muscle"]
+        arms = m["moment_arms"]["opensim_virtual_work"]["pairs"]   # the default method of kneeflow.ms.paths
+        worst_arm = max((v["rms_mm"] for v in arms.values()), default=None)
+        out["muscle_tendon_lengths"] = {"poses": m.get("n_poses"),
+                                        "worst_rms_mm": max(v["rms_mm"] for v in lengths.values()),
+                                        "limit_mm": 0.5}
+        out["moment_arms"] = {"worst_rms_mm": worst_arm, "limit_mm": 1.0}
+    else:
+        out["paths"] = "benchmarks/results/paths_vs_opensim.json missing: run benchmarks/paths_vs_opensim.py"
+    ik = load("ik_vs_opensim.json")
+    r = (ik or {}).get("results", {}).get(model_key)
+    if r:
+        per = r["per_coordinate"]
+        observable = {c: v for c, v in per.items() if v.get("status") == "observable"}
+        rot = [v["rms"] for v in observable.values() if v.get("unit") == "deg"]
+        out["inverse_kinematics"] = {"worst_observable_rotation_rms_deg": max(rot) if rot else None,
+                                     "unobservable_coordinates": [c for c, v in per.items()
+                                                                  if v.get("status") == "unobservable"],
+                                     "limit_deg": 1.0, "opensim_accuracy": r.get("settings", {}).get("opensim_accuracy")}
+    idr = load("id_vs_opensim.json" if model_key == "dm" else f"id_vs_opensim_{model_key}.json")
+    if idr:
+        out["inverse_dynamics"] = {"worst_rms_percent_of_peak": idr["worst_coordinate"]["rms_pct_of_peak"],
+                                   "worst_coordinate": idr["worst_coordinate"]["name"], "limit_percent": 2.0}
+    if model_key == "dm":
+        stage = load("ms_stage_dm.json")
+        if stage:
+            out["whole_stage"] = {"wall_s": stage["process_wall_s"], "limit_s": stage.get("limit_wall_s", 60)}
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", choices=sorted(MODELS), default="dm")
@@ -199,11 +243,21 @@ def main(argv=None) -> int:
         "kneeflow_failed_frames": [int(i) for i in np.flatnonzero(~so.ok)],
         "opensim_failed_frames": [int(i) for i in np.flatnonzero(ref["so_failed"])],
     }
+    figures["chain"] = chain_summary(args.model)
     figures["checks"] = {
         "force_rms": figures["worst_rms_percent_of_peak"] <= LIMITS["force_rms_percent_of_peak"],
         "r_ten_largest": figures["min_r_ten_largest"] >= LIMITS["r_ten_largest"],
         "speedup": figures["speed"]["speedup"] >= LIMITS["speedup_per_frame"],
     }
+    chain = figures["chain"]
+    for key, value, limit in (("lengths", "muscle_tendon_lengths", "worst_rms_mm"),
+                              ("moment_arms", "moment_arms", "worst_rms_mm"),
+                              ("ik", "inverse_kinematics", "worst_observable_rotation_rms_deg"),
+                              ("id", "inverse_dynamics", "worst_rms_percent_of_peak"),
+                              ("whole_stage", "whole_stage", "wall_s")):
+        if value in chain and chain[value].get(limit) is not None:
+            bound = next(v for k, v in chain[value].items() if k.startswith("limit"))
+            figures["checks"][key] = chain[value][limit] <= bound
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(figures, indent=2) + "\n")

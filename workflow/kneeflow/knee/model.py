@@ -233,9 +233,11 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
                                                   grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3))
         elif contact == "fe":
             from .contact_fe import FiniteElementContact  # noqa: PLC0415 (optional, heavier)
-            pair_model = FiniteElementContact.from_contact_surface(
-                cast_mesh, target_mesh, cast.elastic_modulus, cast.poissons_ratio, cast.thickness,
-                **(fe_settings or {}))
+            solid = _casting_solid(osim, cast, cast_mesh, folders)
+            direction = cast_mesh.area_faces @ cast_mesh.face_normals
+            pair_model = FiniteElementContact(solid, target_mesh, cast.elastic_modulus, cast.poissons_ratio,
+                                              articular_direction=direction / np.linalg.norm(direction),
+                                              **(fe_settings or {}))
         else:
             raise InputError(None, "contact", "'ef' or 'fe'", repr(contact))
         lateral, split = None, None
@@ -257,6 +259,35 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     knee.validation = {"contact": check_contact_geometry(knee),
                        "ligament_attachments": check_ligament_attachments(knee, folders)}
     return knee
+
+
+def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh, folders: list[Path]) -> trimesh.Trimesh:
+    """The closed solid (e.g. the tibial insert) that carries a casting contact surface: among
+    the casting body's meshes on the contact mesh's frame, the closed one nearest the surface,
+    in the contact mesh's frame. Finite-element contact needs the whole deformable part."""
+    from ..geometry import SurfaceQuery
+    best, best_d = None, np.inf
+    for geom in osim.bodies[cast.body].geometry:
+        if not geom.mesh_file or geom.frame != cast.frame or geom.mesh_file == cast.mesh_file:
+            continue
+        try:
+            mesh = load_mesh(_find_mesh(geom.mesh_file, folders), units="m", field=f"{cast.body} geometry")
+        except InputError:
+            continue
+        if not mesh.is_watertight:
+            from ..meshio import repair_closed_mesh
+            try:
+                mesh, _ = repair_closed_mesh(mesh, geom.mesh_file, f"{cast.body} geometry")
+            except InputError:
+                continue
+        d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
+        if d < best_d:
+            best, best_d = mesh, d
+    if best is None or best_d > 2e-3:
+        raise InputError(cast.mesh_file, "finite-element contact",
+                         f"a closed solid mesh on frame {cast.frame} containing the contact surface "
+                         "(the deformable part, e.g. the insert)", "none found")
+    return best
 
 
 def _distal_bodies(model: OsimModel, body: str) -> set[str]:

@@ -66,11 +66,15 @@ def write_pressure_maps(knee: KneeModel, result: SimulationResult, frames, folde
     for k in frames:
         state = result.states[k]
         for pair in knee.contacts:
-            mesh = getattr(pair.model, "casting", None) or getattr(pair.model, "surface", None)
-            if mesh is None:
+            model = pair.model
+            if hasattr(model, "surface_points_m") and hasattr(model, "triangles"):   # finite element
+                vertices, faces = model.surface_points_m, model.triangles
+            elif getattr(model, "casting", None) is not None:                       # elastic foundation
+                vertices, faces = model.casting.vertices, model.casting.faces
+            else:
                 continue
             res = state.contacts[pair.name]
-            out = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+            out = trimesh.Trimesh(vertices, faces, process=False)
             if len(res.pressure_pa) != len(out.faces):
                 continue
             out.face_attributes["pressure_pa"] = np.asarray(res.pressure_pa, dtype=np.float64)
