@@ -32,6 +32,12 @@ CAD_FIELDS = {
 BONES = ["femur", "tibia", "patella", "fibula"]
 
 
+def package_files(*relative):
+    """Absolute paths of files of the kneeflow package (as rule inputs: Snakemake tracks a rule's
+    script, not the modules it imports, so generators list their modules to rerun on a change)."""
+    return [str(Path(workflow.basedir) / "workflow" / "kneeflow" / r) for r in relative]
+
+
 def subject(wildcards):
     return SUBJECTS[wildcards.subject]
 

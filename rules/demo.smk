@@ -4,8 +4,7 @@
 rule demo_subject:
     input:
         # the generator's own code: Snakemake tracks the script, not the modules it imports
-        generator=["workflow/kneeflow/demo/generate.py", "workflow/kneeflow/demo/anatomy.py",
-                   "workflow/kneeflow/demo/implants.py", "workflow/kneeflow/imaging/phantom.py"],
+        generator=package_files("demo/generate.py", "demo/anatomy.py", "demo/implants.py", "imaging/phantom.py"),
     output:
         ct="resources/demo/ct.nii.gz",
         cad=expand("resources/demo/cad/{part}.stl",
@@ -28,8 +27,7 @@ rule demo_subject:
 
 rule demo_trials:
     input:
-        generator=["workflow/kneeflow/demo/trials.py", "workflow/kneeflow/ms/generic_model.py",
-                   "workflow/kneeflow/ms/data/generic_lower_limb.yaml"],
+        generator=package_files("demo/trials.py", "ms/generic_model.py", "ms/data/generic_lower_limb.yaml"),
     output:
         model="resources/demo/generic_lower_limb.osim",
         trials=expand("resources/demo/trials/{name}",

@@ -416,6 +416,14 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         state = solve_equilibrium(knee, flexion_rad, q, loads, replace(settings, path_derivative="virtual_work"),
                                   raise_on_failure=False)
         g = state.residual
+    if not state.converged and settings.geometric_stiffness and settings.fallback_virtual_work:
+        # the geometric term can slow a solve where wrapping paths dominate: retry without it
+        from dataclasses import replace
+        retry = solve_equilibrium(knee, flexion_rad, q0, loads,
+                                  replace(settings, geometric_stiffness=False), raise_on_failure=False)
+        if retry.converged or np.max(np.abs(retry.residual)) < np.max(np.abs(state.residual)):
+            state = retry
+            g = state.residual
     if not state.converged and raise_on_failure:
         worst = int(np.argmax(np.abs(g) / np.where(ev.rotational, settings.moment_tol_nm, settings.force_tol_n)))
         raise EquilibriumError(
