@@ -21,6 +21,7 @@ wildcard_constraints:
 include: "rules/demo.smk"
 include: "rules/segment.smk"
 include: "rules/musculoskeletal.smk"
+include: "rules/knee.smk"
 
 
 rule all:

@@ -72,6 +72,9 @@ def all_targets():
             targets += expand("results/{subject}/meshes/{bone}.stl", subject=sid, bone=BONES)
             targets += expand("results/{subject}/segmentation/{name}",
                               subject=sid, name=["labels.nii.gz", "landmarks.json", "qc.json"])
+            if "cad_femoral_component" in SUBJECTS[sid] and "cad_tibial_insert" in SUBJECTS[sid]:
+                targets += expand("results/{subject}/knee/passive_flexion/{name}", subject=sid,
+                                  name=["kinematics.csv", "forces.csv", "qc.json"])
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
                 targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)

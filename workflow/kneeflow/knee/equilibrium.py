@@ -81,7 +81,8 @@ class EquilibriumSettings:
     path_derivative: str = "central"        # dL/dq: "central" differences or "virtual_work" (OpenSim moment arms)
     energy_tolerance: float = 1e-3          # relative energy rise accepted when the residual falls
     fallback_virtual_work: bool = True      # finish a stalled central-difference solve with moment arms
-    geometric_stiffness: bool = True        # add sum T d2L/dq2 of the polyline paths to the tangent
+    geometric_stiffness: bool = False       # add sum T d2L/dq2 of the polyline paths to the tangent
+    _retried: bool = False                  # internal: the toggled retry is running
 
 
 @dataclass
@@ -416,11 +417,13 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         state = solve_equilibrium(knee, flexion_rad, q, loads, replace(settings, path_derivative="virtual_work"),
                                   raise_on_failure=False)
         g = state.residual
-    if not state.converged and settings.geometric_stiffness and settings.fallback_virtual_work:
-        # the geometric term can slow a solve where wrapping paths dominate: retry without it
+    if not state.converged and settings.fallback_virtual_work and not settings._retried:
+        # the geometric term holds a patella pulled by straight muscles but can slow a solve where
+        # wrapping paths dominate: retry once with it toggled
         from dataclasses import replace
         retry = solve_equilibrium(knee, flexion_rad, q0, loads,
-                                  replace(settings, geometric_stiffness=False), raise_on_failure=False)
+                                  replace(settings, geometric_stiffness=not settings.geometric_stiffness,
+                                          _retried=True), raise_on_failure=False)
         if retry.converged or np.max(np.abs(retry.residual)) < np.max(np.abs(state.residual)):
             state = retry
             g = state.residual
