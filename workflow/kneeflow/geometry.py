@@ -99,19 +99,8 @@ class SurfaceQuery:
         return result
 
     def distance(self, points: np.ndarray, chunk: int = 50000) -> np.ndarray:
-        points = np.asarray(points, dtype=float)
-        out = np.empty(len(points))
-        for start in range(0, len(points), chunk):
-            block = points[start:start + chunk]
-            _, index = self.tree.query(block, k=self.k)
-            index = index.reshape(len(block), self.k)
-            repeated = np.repeat(block, self.k, axis=0)
-            nearest = closest_point_on_triangles(self.triangles[index.ravel()], repeated)
-            distance = np.linalg.norm(nearest - repeated, axis=1).reshape(len(block), self.k)
-            out[start:start + chunk] = distance.min(axis=1)
-        return out
-
-
+        """Unsigned distance (m) of each point to the surface."""
+        return self.closest(points, chunk)[2]
 
     def closest(self, points: np.ndarray, chunk: int = 50000):
         """Closest surface point, its face (index into ``self.mesh``) and the distance (m) of each point."""
