@@ -48,8 +48,13 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
         except EquilibriumError:
             if guess is None or not previous:
                 raise
-            # extrapolation can overshoot at a contact change: retry from the last solution
-            state = solve_equilibrium(knee, flexion, previous[-1], loads, settings)
+            # extrapolation can overshoot at a contact or wrap change: continue from the last
+            # solution in four sub-steps of flexion
+            start_flexion = result.states[-1].flexion_rad
+            q = previous[-1]
+            for sub in np.linspace(start_flexion, flexion, 5)[1:]:
+                state = solve_equilibrium(knee, sub, q, loads, settings)
+                q = state.q
         elapsed = time.perf_counter() - start
         previous.append(state.q)
         result.states.append(state)
