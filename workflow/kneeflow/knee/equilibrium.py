@@ -30,11 +30,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..ms.kinematics import rigid_inverse
-from .model import KneeModel
-
 import logging
 import os
+
+from ..ms.kinematics import rigid_inverse
+from .ligaments import ligament_energy, ligament_force_derivative
+from .model import KneeModel
 
 log = logging.getLogger("kneeflow.knee")
 _DEBUG = bool(os.environ.get("KNEEFLOW_DEBUG_EQUILIBRIUM"))
@@ -190,14 +191,11 @@ class _Evaluator:
         """Residual g (11,), tangent K (11, 11) or None, and the state at q."""
         knee, h = self.knee, self.settings.step
         n = len(q)
-        rows = [q]
-        if tangent or True:  # the residual itself needs dL/dq: always perturb
-            for i in range(n):
-                for sgn in (1.0, -1.0):
-                    qi = q.copy()
-                    qi[i] += sgn * h
-                    rows.append(qi)
-        secondary = np.array(rows)
+        # the pose and its central-difference neighbours (+h, -h per coordinate): the residual
+        # itself needs dL/dq, so they are always evaluated
+        steps = np.repeat(np.eye(n), 2, axis=0) * np.tile([h, -h], n)[:, None]
+        rows = np.vstack([q[None], q[None] + steps])
+        secondary = rows
         from .fastpaths import secondary_values
         poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
                                                  self.flexion, secondary), len(rows))
@@ -215,7 +213,6 @@ class _Evaluator:
         F = knee.strands.forces(L[0])
         Fm = self.muscle_forces(Lm[0]) if self.fixed_muscle_forces is None else self.fixed_muscle_forces
         g = dL @ F + dLm @ Fm
-        from .ligaments import ligament_energy
         strain_energy = float(ligament_energy(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                               knee.strands.transition_strain).sum())
         if self.muscle_reference_lengths is None:
@@ -225,7 +222,6 @@ class _Evaluator:
         elastic_energy = strain_energy
         K = None
         if tangent:
-            from .ligaments import ligament_force_derivative
             dF = ligament_force_derivative(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                            knee.strands.transition_strain)
             K = (dL * dF) @ dL.T
