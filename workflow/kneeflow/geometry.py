@@ -210,33 +210,38 @@ class SignedDistanceGrid:
     def __call__(self, points: np.ndarray, gradient: bool = False):
         """Signed distance (m) at each point (n, 3), in the mesh frame; with ``gradient`` also d/dx (n, 3)."""
         points = np.asarray(points, dtype=float)
-        u = (points - self.origin_m) / self.spacing_m
+        u = (points - self.origin_m) * (1.0 / self.spacing_m)
         upper = np.asarray(self.shape) - 1
         # outside the grid: the value at the nearest grid point plus the distance to the grid, so
         # the field stays continuous across the grid's faces
         clamped = np.clip(u, 0.0, upper)
-        outside_m = np.linalg.norm(u - clamped, axis=1) * self.spacing_m
-        u = clamped
-        i0 = np.clip(np.floor(u).astype(int), 0, upper - 1)
-        f = np.clip(u - i0, 0.0, 1.0)
-        v = self.values_m
-        ix, iy, iz = i0[:, 0], i0[:, 1], i0[:, 2]
-        c = np.empty((len(points), 2, 2, 2))
-        for a in (0, 1):
-            for b in (0, 1):
-                for d in (0, 1):
-                    c[:, a, b, d] = v[ix + a, iy + b, iz + d]
-        fx, fy, fz = f[:, 0:1, None], f[:, 1:2], f[:, 2]
-        cx = c[:, 0] * (1 - fx) + c[:, 1] * fx          # (n, 2, 2) over (y, z)
-        cxy = cx[:, 0] * (1 - fy) + cx[:, 1] * fy        # (n, 2) over z
-        value = cxy[:, 0] * (1 - fz) + cxy[:, 1] * fz + outside_m
+        beyond = u - clamped
+        outside_m = np.sqrt(np.einsum("ij,ij->i", beyond, beyond)) * self.spacing_m
+        i0 = np.minimum(clamped.astype(np.intp), upper - 1)          # floor (clamped >= 0)
+        f = clamped - i0
+        ny, nz = self.shape[1], self.shape[2]
+        flat = (i0[:, 0] * ny + i0[:, 1]) * nz + i0[:, 2]
+        v = self.values_m.reshape(-1)
+        sx, sy = ny * nz, nz
+        c000, c001 = v[flat], v[flat + 1]
+        c010, c011 = v[flat + sy], v[flat + sy + 1]
+        c100, c101 = v[flat + sx], v[flat + sx + 1]
+        c110, c111 = v[flat + sx + sy], v[flat + sx + sy + 1]
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        c00 = c000 + fx * (c100 - c000)                   # interpolate along x
+        c01 = c001 + fx * (c101 - c001)
+        c10 = c010 + fx * (c110 - c010)
+        c11 = c011 + fx * (c111 - c011)
+        c0 = c00 + fy * (c10 - c00)                       # then y
+        c1 = c01 + fy * (c11 - c01)
+        value = c0 + fz * (c1 - c0) + outside_m           # then z
         if not gradient:
             return value
-        dx = c[:, 1] - c[:, 0]
-        dx = dx[:, 0] * (1 - fy) + dx[:, 1] * fy
-        gx = dx[:, 0] * (1 - fz) + dx[:, 1] * fz
-        dy = cx[:, 1] - cx[:, 0]
-        gy = dy[:, 0] * (1 - fz) + dy[:, 1] * fz
-        gz = cxy[:, 1] - cxy[:, 0]
+        d0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000))
+        d1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001))
+        gx = d0 + fz * (d1 - d0)
+        gy0, gy1 = c10 - c00, c11 - c01
+        gy = gy0 + fz * (gy1 - gy0)
+        gz = c1 - c0
         grad = np.stack([gx, gy, gz], axis=1) / self.spacing_m
         return value, grad

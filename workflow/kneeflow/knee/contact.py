@@ -25,6 +25,9 @@ The depth is the signed distance of the triangle centre to the target surface (n
 the casting normal as in OpenSim-JAM): the two agree where the surfaces are nearly parallel,
 which is the articular case; at sharp target edges (a punch's rim) the distance field gives the
 distance to the nearest face instead.
+
+``contact_stiffness(result, X, dX_dq)`` (both models) is the analytic tangent K = -dQ/dq of the
+generalized contact force Q_i = sum_k f_k . dx_k/dq_i (target frame), neglecting d2X/dq2.
 """
 
 from __future__ import annotations
@@ -106,6 +109,25 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def target_gradient(target, points: np.ndarray, step_m: float = 1e-6) -> np.ndarray:
+    """grad phi (n, 3) of a target signed distance at points (n, 3): a :class:`SignedDistanceGrid`'s
+    own (the derivative of its trilinear field), else central differences of ``target(points)``."""
+    points = np.asarray(points, float)
+    if isinstance(target, SignedDistanceGrid):
+        return target(points, gradient=True)[1]
+    offsets = step_m * np.vstack([np.eye(3), -np.eye(3)])                     # (6, 3)
+    values = np.asarray(target((points[None] + offsets[:, None]).reshape(-1, 3)), float).reshape(6, -1)
+    return ((values[:3] - values[3:]) / (2 * step_m)).T
+
+
+def force_rotation_stiffness(dX_dq: np.ndarray, centres_m: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
+    """K_ij = -sum_k (A_i [c_k; 1]) . (A_j[:3, :3] F_k) (n, n): forces F_k fixed in the casting
+    frame (N) turning with the pose, at points c_k (m, casting frame); A = ``dX_dq`` (n, 4, 4)."""
+    A = np.asarray(dX_dq, float)
+    moments = np.c_[centres_m, np.ones(len(centres_m))].T @ np.asarray(forces_n, float)   # (4, 3)
+    return -np.einsum("iab,jac,bc->ij", A[:, :3, :], A[:, :3, :3], moments)
+
+
 class ElasticFoundationContact:
     """Elastic-foundation contact of a casting mesh against a rigid (or layered) target.
 
@@ -172,6 +194,46 @@ class ElasticFoundationContact:
         force = -(pressure * self.areas_m2)[:, None] * self.normals
         return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
                              triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
+
+    def contact_stiffness(self, result: ContactResult, casting_to_target: np.ndarray, dX_dq: np.ndarray,
+                          *, geometric: bool = True) -> np.ndarray:
+        """Contact tangent K = -dQ/dq (n, n; N/m, N, N m per unit of q) at the pose of ``result``.
+
+        Q_i = sum_k f_k . v_ki with f_k = R F_k (R = X[:3, :3], F_k = result.triangle_force_n[k],
+        casting frame) and v_ki = A_i[:3, :3] c_k + A_i[:3, 3] (X = ``casting_to_target``,
+        A = ``dX_dq`` (n, 4, 4), c_k = result.triangle_centre_m[k]); dA/dq is neglected.
+        With e_k = f_k / |f_k|, g_k = grad phi(X c_k) (target normal) and w_k = (dp/dd)_k a_k:
+
+        * ``geometric=False``: K_ij = sum_k w_k (e_k . v_ki)(e_k . v_kj) (g taken as e: symmetric);
+        * ``geometric=True`` (default, the exact derivative):
+          K_ij = sum_k w_k (e_k . v_ki)(g_k . v_kj) - sum_k v_ki . (A_j[:3, :3] F_k), i.e. plus
+          the rolling of the patch over the curved target and the rotation of the forces (fixed in
+          the casting frame) with X; the two O(|F|) terms are each asymmetric, their sum nearly
+          symmetric (~4e-4 relative in the tests, as the finite-difference tangent).
+        """
+        X = np.asarray(casting_to_target, float)
+        A = np.asarray(dX_dq, float)
+        n = A.shape[0]
+        loaded = np.asarray(result.pressure_pa) > 0
+        if not loaded.any():
+            return np.zeros((n, n))
+        centres = np.asarray(result.triangle_centre_m)[loaded]
+        c = np.c_[centres, np.ones(len(centres))]
+        A12 = A[:, :3, :].reshape(n, 12)
+
+        def along(u):                                                    # (n, n_loaded): u_k . v_ki
+            return A12 @ (u[:, :, None] * c[:, None, :]).reshape(-1, 12).T
+
+        force = np.asarray(result.triangle_force_n)[loaded]
+        f = force @ X[:3, :3].T
+        size = np.linalg.norm(f, axis=1, keepdims=True)
+        direction = np.divide(f, size, out=np.zeros_like(f), where=size > 0)
+        weight = self.pressure_derivative(result.depth_m[loaded]) * result.triangle_area_m2[loaded]
+        ev = along(direction)
+        if not geometric:
+            return (ev * weight) @ ev.T
+        K = (ev * weight) @ along(target_gradient(self.target, transform_points(X, centres))).T
+        return K + force_rotation_stiffness(A, centres, force)
 
     def pressure_derivative(self, depth_m: np.ndarray) -> np.ndarray:
         """dp/dd (Pa/m) at the given depths (zero where not in contact)."""

@@ -51,6 +51,9 @@ Model (all in the casting body's frame)
   -sum_i n_i int_t N_i p dA (~ -p A n), so that the triangle forces add up exactly to the nodal
   loads and, at equilibrium, to minus the reaction of the fixed boundary (both in ``extra`` /
   :meth:`FiniteElementContact.reaction_force`).
+* Tangent (:meth:`FiniteElementContact.contact_stiffness`): K = -dQ/dq of the generalized contact
+  force from the active set's C_AA p_A = (M d)_A, d differentiated through grad phi, plus the
+  rotation of the forces with the pose.
 
 Verification (``tests/unit/test_contact_fe.py``, ``benchmarks/fe_contact.py``): a rigid sphere on
 an elastic block against Hertz (1882, J reine angew Math 92:156; Johnson 1985, *Contact
@@ -71,7 +74,7 @@ import scipy.sparse as sp
 import trimesh
 
 from ..geometry import SignedDistanceGrid
-from .contact import ContactResult, transform_points
+from .contact import ContactResult, force_rotation_stiffness, target_gradient, transform_points
 
 __all__ = ["FiniteElementContact", "tetrahedralize", "resurface", "hertz_sphere"]
 
@@ -437,6 +440,7 @@ class FiniteElementContact:
         self._warm_y = np.zeros(len(self.nodes))
         self.last_pressure: np.ndarray | None = None
         self._displacement: np.ndarray | None = None
+        self._work_moments_cache: np.ndarray | None = None
 
     # ---------------------------------------------------------------- construction
 
@@ -711,7 +715,8 @@ class FiniteElementContact:
         ``extra``: node_pressure_pa / node_overlap_m (per pressure node), nodal_force_sum_n (the
         sum of the nodal loads, = sum of triangle_force_n), contact_area_m2 (the tributary area,
         int psi_j dA, of the loaded nodes: the area where the pressure's nodal values are positive,
-        without the overestimate of counting every triangle with one loaded node), working_set,
+        without the overestimate of counting every triangle with one loaded node), active_nodes
+        (indices into the pressure nodes with p > 0, for :meth:`contact_stiffness`), working_set,
         qp_solves, osqp_iterations, status, time_s.
         """
         t0 = time.perf_counter()
@@ -730,8 +735,74 @@ class FiniteElementContact:
         result.extra.update(info)
         loaded = pressure > 1e-9 * max(float(pressure.max(initial=0.0)), 1e-300)
         result.extra["contact_area_m2"] = float(self._node_area[loaded].sum())
-        result.extra.update({"node_overlap_m": overlap, "time_s": time.perf_counter() - t0})
+        result.extra.update({"node_overlap_m": overlap, "active_nodes": np.flatnonzero(pressure > 0),
+                             "time_s": time.perf_counter() - t0})
         return result
+
+    def contact_stiffness(self, result: ContactResult, casting_to_target: np.ndarray, dX_dq: np.ndarray,
+                          *, geometric: bool = True) -> np.ndarray:
+        """Contact tangent K = -dQ/dq (n, n; N/m, N, N m per unit of q) at the pose of ``result``.
+
+        Q_i = sum_t f_t . v_ti, f_t = R F_t (R = X[:3, :3], F_t = result.triangle_force_n[t]),
+        v_ti = A_i[:3, :3] c_t + A_i[:3, 3] (X = ``casting_to_target``, A = ``dX_dq`` (n, 4, 4),
+        c_t the triangle centres); dA/dq is neglected. F is linear in the nodal pressure,
+        Q = W p, and on the active set (``result.extra["active_nodes"]``, p > 0) the polished
+        pressure solves C_AA p_A = (M d)_A, d_m = -phi(X x_m), so
+
+            K = -W_A C_AA^-1 M_A D,   D_mj = dd_m/dq_j = -grad phi(X x_m) . (A_j [x_m; 1])
+
+        (Cholesky of C_AA), plus with ``geometric=True`` (default, the exact derivative) the
+        rotation of the forces with X, K_ij -= sum_t v_ti . (A_j[:3, :3] F_t). With
+        ``geometric=False`` grad phi is replaced by -R n_m (the nodal normal, as the force) and
+        the rotation term dropped: the material part only (close to symmetric, ~1e-3; the
+        exact tangent is as asymmetric as the model's finite-difference one, ~1e-2 in the tests).
+        Cost: one Cholesky of C_AA, a few small products (well under one :meth:`evaluate`).
+        """
+        from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+        X = np.asarray(casting_to_target, float)
+        A = np.asarray(dX_dq, float)
+        n = A.shape[0]
+        pressure = np.asarray(result.extra["node_pressure_pa"], float)
+        active = result.extra.get("active_nodes")
+        active = np.flatnonzero(pressure > 0) if active is None else np.asarray(active, int)
+        if len(active) == 0:
+            return np.zeros((n, n))
+        R = X[:3, :3]
+        # Q_i = -sum_b p_b Z_b : (R' A_i[:3, :]) (Z_b constant, casting frame): W_A = dQ/dp_A
+        B = np.einsum("ba,ibc->iac", R, A[:, :3, :]).reshape(n, 12)
+        W = -B @ self._work_moments()[active].T                               # (n, |A|)
+        # (M D)_A, D_mj = -grad phi(X x_m) . (A_j [x_m; 1]) on the nodes coupled to A by M
+        M_A = self.M[active]
+        support = np.unique(M_A.indices)
+        x = np.c_[self.node_position_m[support], np.ones(len(support))]
+        grad = target_gradient(self.target, transform_points(X, x[:, :3])) if geometric \
+            else -self.node_normal[support] @ R.T
+        D = np.zeros((len(self.nodes), n))
+        D[support] = -(grad[:, :, None] * x[:, None, :]).reshape(-1, 12) @ A[:, :3, :].reshape(n, 12).T
+        rhs = M_A @ D
+        C = self._C[np.ix_(active, active)]
+        with _single_threaded_blas():                                         # small dense algebra
+            try:
+                dp = cho_solve(cho_factor(C), rhs)
+            except LinAlgError:
+                dp = np.linalg.lstsq(C, rhs, rcond=None)[0]
+        K = -W @ dp
+        if geometric:
+            K += force_rotation_stiffness(A, result.triangle_centre_m, result.triangle_force_n)
+        return K
+
+    def _work_moments(self) -> np.ndarray:
+        """Z (pressure nodes, 12): the virtual work of the triangle forces is
+        sum_t F_t . (B [c_t; 1]) = -sum_b p_b Z_b : B for any 3x4 B, Z_b = sum_t N_tb (x) [c_t; 1],
+        N_tb = sum_a w[t, a, b] n_a (computed once)."""
+        if self._work_moments_cache is None:
+            N = np.einsum("tab,tac->tbc", self._triangle_weights, self.surface_normal[self._triangle_local])
+            c = np.c_[self.triangle_centre_m, np.ones(len(self.triangle_centre_m))]
+            Z = np.zeros((len(self.surface_points_m), 3, 4))
+            np.add.at(Z, self._triangle_local, N[:, :, :, None] * c[:, None, None, :])
+            self._work_moments_cache = Z[self.nodes].reshape(len(self.nodes), 12)
+        return self._work_moments_cache
 
     def _result(self, pressure: np.ndarray, depth: np.ndarray) -> ContactResult:
         p_all = np.zeros(len(self.surface_points_m))

@@ -13,9 +13,16 @@ tibia. This is the gradient of the potential when the forces are conservative.
 
 Solver: damped Newton (Levenberg-Marquardt) with the tangent matrix
 K = sum_s F'_s dL_s/dq dL_s/dq^T (ligament stiffness; the geometric term F d2L/dq2 is left to the
-damping) + the contact stiffness (see :func:`_contact_tangent`); dL/dq = -(OpenSim's virtual-work
-moment arms) at the pose, or central differences of the path lengths; the perturbed body poses
-(contact point velocities, mass-centre velocities) are evaluated in one vectorised batch.
+damping) + the contact stiffness (see :func:`_contact_tangent`). Paths are iterated on *frozen*
+(:class:`kneeflow.knee.fastpaths.FrozenPaths`): the current path, wrap tangent points held on
+their surface's body, exact at the pose where it was frozen, with OpenSim's virtual-work
+derivative there (``MomentArmSolver``). dL/dq are central differences of the frozen lengths
+(smooth, cheap: every pose of the batch is a polyline). The paths are refrozen at the solution
+of the frozen problem (and when a solve moves far from the freeze pose), and the solve goes on
+until the residual at a freshly frozen pose, the true virtual-work residual, is within tolerance.
+``path_derivative="central"`` instead differentiates the exact (wrapped) lengths at every
+iteration (slower, noisy where a wrap switches). The perturbed body poses (contact point
+velocities, mass-centre velocities) are evaluated in one vectorised batch.
 Steps are limited (``max_step_rad``, ``max_step_m``); a step is accepted when the potential energy
 (ligament strain energy, contact energy, muscle tension times length, gravity, external work)
 decreases, or stays within round-off while the residual decreases. Muscle tensions from
@@ -79,10 +86,16 @@ class EquilibriumSettings:
     max_step_rad: float = np.deg2rad(2.0)
     max_step_m: float = 1.0e-3
     characteristic_length_m: float = 0.03   # converts moments to forces in the residual norm
-    path_derivative: str = "central"        # dL/dq: "central" differences or "virtual_work" (OpenSim moment arms)
-    energy_tolerance: float = 1e-3          # relative energy rise accepted when the residual falls
-    fallback_virtual_work: bool = True      # finish a stalled central-difference solve with moment arms
-    geometric_stiffness: bool = False       # add sum T d2L/dq2 of the polyline paths to the tangent
+    path_derivative: str = "frozen"         # dL/dq of "frozen" paths (refrozen to convergence) or "central" of exact
+    energy_tolerance: float | None = None   # relative energy rise accepted when the residual falls
+    #                                         (None: 1e-9 with frozen paths, 1e-3 with "central": wrap switches)
+    residual_energy_rise: float = 1e-4      # relative energy rise accepted for a step that lowers the residual
+    refreeze_rad: float = np.deg2rad(1.0)   # refreeze the paths when the solve moves further than this
+    refreeze_m: float = 1.0e-3              # ... or this from the freeze pose
+    max_path_updates: int = 12              # refreezes for distance per solve (the convergence check always refreezes)
+    retry_toggled_geometric: bool = True    # a stalled solve is retried once with geometric_stiffness toggled
+    geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
+    hessian_reuse_rad: float = np.deg2rad(3.0)  # reuse the paths' d2L/dq2 over this much flexion
     _retried: bool = False                  # internal: the toggled retry is running
 
 
@@ -103,6 +116,8 @@ class KneeState:
     converged: bool = False
     energy_j: float = 0.0
     elastic_energy_j: float = 0.0
+    path_updates: int = 0             # exact path evaluations of the solve
+    frozen_paths: tuple | None = None # (ligaments, muscles FrozenPaths, (flexion, path hessians) or None)
 
 
 class _Evaluator:
@@ -122,56 +137,94 @@ class _Evaluator:
         self.posture_q = knee.coordinate_matrix(0.0, knee.default_secondary()[None])[0]
         self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
+        self.frozen = settings.path_derivative == "frozen"
+        if settings.path_derivative not in ("frozen", "central"):
+            raise ValueError(f"path_derivative must be 'frozen' or 'central', got {settings.path_derivative!r}")
+        if self.frozen and not (knee.fast_ligaments.freezable(names) and knee.fast_muscles.freezable(names)):
+            self.frozen = False          # a moving or conditional point driven by a secondary coordinate
+        self.frozen_paths = None         # (ligaments, muscles) FrozenPaths
+        self.freeze_q = None
+        self.inherited = False           # frozen elsewhere (the previous frame)
+        self.path_updates = 0
+        self._hessians = None            # d2L/dq2 of the frozen paths (kept for ``hessian_reuse_rad``)
+        self._hessian_flexion = None
 
-    def _geometric_stiffness(self, q: np.ndarray, F: np.ndarray, Fm: np.ndarray) -> np.ndarray:
-        """sum_p T_p d2L_p/dq2 over the polyline paths (exact lengths, cheap): mixed central
-        differences with step ``settings.step`` over all coordinate pairs in one pose batch, its
-        positive semi-definite part. This is what holds e.g. a patella pulled by fixed muscle
-        tensions; wrapping paths are left to the damping."""
-        knee, h = self.knee, self.settings.step
-        polys = [(knee.fast_ligaments, F), (knee.fast_muscles, Fm)]
-        tension = [(fl.polylines, T[fl.poly]) for fl, T in polys if fl.poly and np.any(T[fl.poly] != 0)]
-        n = len(q)
-        if not tension:
-            return np.zeros((n, n))
+    def _batch(self, q: np.ndarray, steps: np.ndarray):
+        """Poses (and full coordinates when needed) of q and q + each row of ``steps``."""
         from .fastpaths import secondary_values
-        pairs = [(i, j) for i in range(n) for j in range(i, n)]
-        rows = []
-        for i, j in pairs:
-            for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-                r = q.copy()
-                r[i] += si * h
-                r[j] += sj * h
-                rows.append(r)
-        rows = np.array(rows)
+        knee = self.knee
+        rows = np.vstack([q[None], q[None] + steps])
         poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
                                                  self.flexion, rows), len(rows))
-        K = np.zeros((n, n))
-        for paths, T in tension:
-            L = paths.lengths(poses).reshape(len(pairs), 4, -1)
-            d2 = (L[:, 0] - L[:, 1] - L[:, 2] + L[:, 3]) / (4 * h * h)     # (pairs, n_paths)
-            values = d2 @ T
-            for (i, j), v in zip(pairs, values):
-                K[i, j] += v
-                if i != j:
-                    K[j, i] += v
-        # keep the positive semi-definite part: the Gauss-Newton matrix stays a descent metric
-        w, V = np.linalg.eigh(K)
-        return (V * np.maximum(w, 0.0)) @ V.T
+        return rows, poses
 
-    def _lengths_and_arms(self, pathset, Q0: np.ndarray, key: str):
-        """Lengths (1, n) and dL/dq (11, n) at one pose: OpenSim's virtual-work moment arms
-        (smooth where the wrap solvers switch or iterate; :func:`kneeflow.ms.paths.moment_arms`)."""
-        from ..ms.paths import moment_arms
-        if not pathset.paths:
-            return np.zeros((1, 0)), np.zeros((len(self.knee.secondary), 0))
-        L = pathset.lengths(Q0)
-        if key not in self._masks:
-            _, self._masks[key] = moment_arms(self.knee.osim, Q0, paths=pathset.paths, muscle_names=pathset.names,
-                                              coordinate_names=self.knee.secondary)
-        arms, _ = moment_arms(self.knee.osim, Q0, paths=pathset.paths, muscle_names=pathset.names,
-                              coordinate_names=self.knee.secondary, mask=self._masks[key])
-        return L, -arms[0].T
+    def freeze(self, q: np.ndarray) -> None:
+        """Evaluate the paths exactly at q and freeze them there."""
+        knee = self.knee
+        rows, poses = self._batch(q, np.zeros((0, len(q))))
+        needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates
+        Q = knee.coordinate_matrix(self.flexion, rows) if needs_q else None
+        _, lig = knee.fast_ligaments.freeze(poses, Q)
+        _, mus = knee.fast_muscles.freeze(poses, Q)
+        self.frozen_paths = (lig, mus)
+        self.freeze_q = q.copy()
+        self.inherited = False
+        self.path_updates += 1
+
+    def fresh(self, q: np.ndarray) -> bool:
+        return not self.frozen or (not self.inherited and self.freeze_q is not None
+                                   and np.array_equal(q, self.freeze_q))
+
+    def far_from_freeze(self, q: np.ndarray) -> bool:
+        if not self.frozen or self.freeze_q is None:
+            return False
+        limit = np.where(self.rotational, self.settings.refreeze_rad, self.settings.refreeze_m)
+        return bool(np.any(np.abs(q - self.freeze_q) > limit))
+
+    def _path_hessians(self, q: np.ndarray):
+        """d2L/dq2 (n_paths, 11, 11) of the frozen ligament and muscle paths at q (or of the
+        polylines when not frozen): mixed central differences with step ``settings.step`` over all
+        coordinate pairs in one pose batch. Computed once per freeze (they change slowly)."""
+        knee, h = self.knee, self.settings.step
+        if self.frozen and self.frozen_paths is not None:
+            families = [self.frozen_paths[0], self.frozen_paths[1]]
+        else:
+            families = [knee.fast_ligaments.polylines, knee.fast_muscles.polylines]
+        n = len(q)
+        pairs = [(i, j) for i in range(n) for j in range(i, n)]
+        steps = np.zeros((4 * len(pairs), n))
+        for k, (i, j) in enumerate(pairs):
+            for m, (si, sj) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+                steps[4 * k + m, i] += si * h
+                steps[4 * k + m, j] += sj * h
+        _, poses = self._batch(q, steps)
+        poses = {b: T[1:] for b, T in poses.items()}
+        out = []
+        rows = np.array([i for i, _ in pairs])
+        cols = np.array([j for _, j in pairs])
+        for paths in families:
+            H = np.zeros((paths.n, n, n))
+            if paths.n:
+                L = paths.lengths(poses).reshape(len(pairs), 4, -1)
+                d2 = (L[:, 0] - L[:, 1] - L[:, 2] + L[:, 3]) / (4 * h * h)     # (pairs, n_paths)
+                H[:, rows, cols] = d2.T
+                H[:, cols, rows] = d2.T
+            out.append(H)
+        return out
+
+    def _geometric_stiffness(self, q: np.ndarray, F: np.ndarray, Fm: np.ndarray) -> np.ndarray:
+        """sum_p T_p d2L_p/dq2 over the paths (d2L/dq2 from :meth:`_path_hessians`, kept within
+        ``settings.hessian_reuse_rad`` of flexion: they change slowly), with the tensions at q. This is what holds e.g. a patella pulled by fixed muscle
+        tensions (a tension turning with the body it pulls)."""
+        if self._hessians is None or not self.frozen:
+            self._hessians = self._path_hessians(q)
+            self._hessian_flexion = self.flexion
+        H_lig, H_mus = self._hessians
+        if self.frozen:
+            return np.einsum("p,pij->ij", F, H_lig) + np.einsum("p,pij->ij", Fm, H_mus)
+        knee = self.knee
+        return (np.einsum("p,pij->ij", F[knee.fast_ligaments.poly], H_lig)
+                + np.einsum("p,pij->ij", Fm[knee.fast_muscles.poly], H_mus))
 
     def muscle_forces(self, lengths: np.ndarray) -> np.ndarray:
         knee, loads = self.knee, self.loads
@@ -194,22 +247,19 @@ class _Evaluator:
         # the pose and its central-difference neighbours (+h, -h per coordinate): the residual
         # itself needs dL/dq, so they are always evaluated
         steps = np.repeat(np.eye(n), 2, axis=0) * np.tile([h, -h], n)[:, None]
-        rows = np.vstack([q[None], q[None] + steps])
-        secondary = rows
-        from .fastpaths import secondary_values
-        poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
-                                                 self.flexion, secondary), len(rows))
-        needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates \
-            or self.settings.path_derivative == "virtual_work"
-        Q = knee.coordinate_matrix(self.flexion, secondary) if needs_q else None
-        if self.settings.path_derivative == "virtual_work":
-            L, dL = self._lengths_and_arms(knee.ligament_paths, Q[:1], "ligaments")
-            Lm, dLm = self._lengths_and_arms(knee.muscle_paths, Q[:1], "muscles")
+        rows, poses = self._batch(q, steps)
+        if self.frozen:
+            if self.frozen_paths is None:
+                self.freeze(q)
+            L = self.frozen_paths[0].lengths(poses)
+            Lm = self.frozen_paths[1].lengths(poses)
         else:
+            needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates
+            Q = knee.coordinate_matrix(self.flexion, rows) if needs_q else None
             L = knee.fast_ligaments.lengths(poses, Q)
             Lm = knee.fast_muscles.lengths(poses, Q)
-            dL = (L[1::2] - L[2::2]) / (2 * h)           # (11, n_strands)
-            dLm = (Lm[1::2] - Lm[2::2]) / (2 * h)
+        dL = (L[1::2] - L[2::2]) / (2 * h)           # (11, n_strands)
+        dLm = (Lm[1::2] - Lm[2::2]) / (2 * h)
         F = knee.strands.forces(L[0])
         Fm = self.muscle_forces(Lm[0]) if self.fixed_muscle_forces is None else self.fixed_muscle_forces
         g = dL @ F + dLm @ Fm
@@ -278,6 +328,11 @@ class _Evaluator:
         state.elastic_energy_j = elastic_energy
         return g, K, state
 
+    def near(self, g: np.ndarray) -> bool:
+        """Within 30 tolerances: the residual norm alone decides which steps are taken."""
+        tol = np.where(self.rotational, self.settings.moment_tol_nm, self.settings.force_tol_n)
+        return bool(np.all(np.abs(g) <= 30 * tol))
+
     def scaled_norm(self, g: np.ndarray) -> float:
         s = np.where(self.rotational, 1.0 / self.settings.characteristic_length_m, 1.0)
         return float(np.linalg.norm(g * s))
@@ -302,22 +357,15 @@ def _rotation_vector(R: np.ndarray) -> np.ndarray:
 
 
 def _contact_tangent(model, result, X: np.ndarray, A: np.ndarray, h: float) -> np.ndarray:
-    """dQ_contact/dq (11, 11) with the sign of the residual (K_c = -dQ_c/dq).
-
-    Elastic foundation: K_c = sum_k (dp/dd)_k A_k (n_k . v_k,i)(n_k . v_k,j), n_k the force
-    direction and v_k,i = dx_k/dq_i (the change of the force directions neglected). Other models:
-    central differences of the triangle forces at the perturbed poses X[1::2], X[2::2].
-    """
+    """dQ_contact/dq (11, 11) with the sign of the residual (K_c = -dQ_c/dq): the model's own
+    analytic tangent (``contact_stiffness``: pressure change, rolling over the target and rotation
+    of the forces), else central differences of the triangle forces at the perturbed poses."""
+    if hasattr(model, "contact_stiffness"):
+        return model.contact_stiffness(result, X[0], A)
     n = A.shape[0]
     loaded = result.pressure_pa > 0
     c = np.c_[result.triangle_centre_m[loaded], np.ones(int(loaded.sum()))]
     v = np.einsum("iab,kb->ika", A[:, :3, :], c)                       # (11, n_loaded, 3) target frame
-    if hasattr(model, "pressure_derivative"):
-        f = _target_forces(X[0], result)[loaded]
-        direction = f / np.linalg.norm(f, axis=1, keepdims=True)
-        weight = model.pressure_derivative(result.depth_m[loaded]) * result.triangle_area_m2[loaded]
-        nv = np.einsum("ika,ka->ik", v, direction)                      # (11, n_loaded)
-        return (nv * weight) @ nv.T
     K = np.zeros((n, n))
     for j in range(n):
         if not np.any(np.abs(A[j]) > 0):
@@ -336,20 +384,22 @@ def _target_forces(X: np.ndarray, result) -> np.ndarray:
 
 def _contact_virtual_work(X0: np.ndarray, A: np.ndarray, result):
     """Q_i = sum_k f_k . (A_i [c_k; 1]) with f_k in the target frame; returns (Q, moment matrix)."""
-    f = _target_forces(X0, result)
-    loaded = np.any(f != 0, axis=1)
-    if not loaded.any():
+    loaded = np.flatnonzero(result.pressure_pa > 0)
+    if not len(loaded):
         return np.zeros(A.shape[0]), None
-    c = np.c_[result.triangle_centre_m[loaded], np.ones(int(loaded.sum()))]
-    M = f[loaded].T @ c                                    # (3, 4)
+    f = result.triangle_force_n[loaded] @ X0[:3, :3].T
+    c = np.c_[result.triangle_centre_m[loaded], np.ones(len(loaded))]
+    M = f.T @ c                                            # (3, 4)
     return np.einsum("iab,ab->i", A[:, :3, :], M), M
 
 
 def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None = None,
                       loads: KneeLoads | None = None, settings: EquilibriumSettings | None = None,
-                      raise_on_failure: bool = True) -> KneeState:
+                      raise_on_failure: bool = True, frozen_paths: tuple | None = None) -> KneeState:
     """Secondary coordinates in equilibrium at ``flexion_rad``, starting from ``q0`` (default pose).
 
+    ``frozen_paths``: the frozen paths of a nearby solve (``KneeState.frozen_paths`` of the
+    previous frame) to start from instead of an exact path evaluation at ``q0``.
     Raises :class:`EquilibriumError` with the residual when it does not converge (unless
     ``raise_on_failure`` is False: the last state is returned with ``converged=False``).
     """
@@ -357,18 +407,37 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
     settings = settings or EquilibriumSettings()
     ev = _Evaluator(knee, flexion_rad, loads, settings)
     q = knee.default_secondary() if q0 is None else np.asarray(q0, dtype=float).copy()
+    if ev.frozen:
+        if frozen_paths is not None:
+            ev.frozen_paths, ev.freeze_q, ev.inherited = frozen_paths[:2], q.copy(), True
+            if len(frozen_paths) > 2 and frozen_paths[2] is not None:
+                flexion, hessians = frozen_paths[2]
+                if abs(flexion - flexion_rad) <= settings.hessian_reuse_rad:
+                    ev._hessians, ev._hessian_flexion = hessians, flexion
+        else:
+            ev.freeze(q)
     g, K, state = ev.evaluate(q)
     # muscle tensions from the activations at the starting pose (the previous frame's solution
     # when warm-started), held within the solve: a conservative field of fixed tensions
     ev.fixed_muscle_forces = state.muscle_force_n.copy()
-    mu = 1e-4
+    mu, nu = 1e-4, 2.0
+    tolerance = settings.energy_tolerance if settings.energy_tolerance is not None else (1e-9 if ev.frozen else 1e-3)
     limit = np.where(ev.rotational, settings.max_step_rad, settings.max_step_m)
     done = 0
+
+    def refreeze():
+        nonlocal g, K, state
+        ev.freeze(q)
+        g, K, state = ev.evaluate(q)
+
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
         if ev.converged(g):
-            state.iterations, state.converged = iteration - 1, True
-            return state
+            if ev.fresh(q):
+                break
+            refreeze()               # the frozen problem is solved: check the true residual
+            if ev.converged(g):
+                break
         diag = np.abs(np.diag(K))
         floor = np.zeros_like(diag)
         for kind in (True, False):
@@ -379,41 +448,63 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         accepted = False
         for _ in range(16):
             try:
-                dq = -np.linalg.solve(K + mu * D, g)
+                step = -np.linalg.solve(K + mu * D, g)
             except np.linalg.LinAlgError:
                 mu = max(mu * 10, 1e-6)
                 continue
-            scale = np.max(np.abs(dq) / limit)
+            scale = np.max(np.abs(step) / limit)
             if scale > 1:
-                dq /= scale
-            g_new, K_new, state_new = ev.evaluate(q + dq)
-            if _DEBUG:
-                print(f"it {iteration} mu {mu:.1e} E {state.energy_j:.9g} -> {state_new.energy_j:.9g} "
-                      f"|g| {ev.scaled_norm(g):.4g} -> {ev.scaled_norm(g_new):.4g} step {np.abs(dq).max():.2e}")
-            decrease = state_new.energy_j - state.energy_j
-            # wrap surfaces make path lengths (so the energy) jump by ~1e-5 m where a path
-            # switches: accept a step that lowers the residual within a small energy tolerance
-            roundoff = settings.energy_tolerance * max(abs(state.elastic_energy_j), 1.0)
-            if decrease < -roundoff or (decrease <= roundoff and ev.scaled_norm(g_new) < ev.scaled_norm(g)):
+                step /= scale
+            # the damped step, then (soft modes: a good direction that overshoots) 0.4 of it
+            for fraction in (1.0, 0.4):
+                dq = fraction * step
+                g_new, K_new, state_new = ev.evaluate(q + dq)
+                if _DEBUG:
+                    print(f"it {iteration} mu {mu:.1e} t {fraction} E {state.energy_j:.9g} -> {state_new.energy_j:.9g} "
+                          f"|g| {ev.scaled_norm(g):.4g} -> {ev.scaled_norm(g_new):.4g} step {np.abs(dq).max():.2e} "
+                          f"updates {ev.path_updates}")
+                decrease = state_new.energy_j - state.energy_j
+                # accept an energy decrease, or a lower residual with at most a small energy rise
+                # (exact wrapped lengths jump by ~1e-5 m where a wrap switches; the contact force
+                # along the casting normal is not exactly the gradient of the contact energy)
+                roundoff = tolerance * max(abs(state.elastic_energy_j), 1.0)
+                rise = max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
+                lower = ev.scaled_norm(g_new) < ev.scaled_norm(g)
+                if (lower and decrease <= rise) or (decrease < -roundoff and not ev.near(g)):
+                    accepted = True
+                    break
+            if accepted:
+                # damping from the gain ratio (Nielsen 1999, IMM-REP-1999-05) of the energy, or of
+                # the residual norm where the energy is flat to round-off
+                predicted = -(g @ dq + 0.5 * dq @ K @ dq)
+                if decrease < -roundoff and predicted > 0:
+                    rho = -decrease / predicted
+                else:
+                    n0, n1 = ev.scaled_norm(g) ** 2, ev.scaled_norm(g_new) ** 2
+                    model = n0 - ev.scaled_norm(g + K @ dq) ** 2
+                    rho = (n0 - n1) / model if model > 0 else 0.5
+                if rho > 0 and fraction == 1.0:
+                    mu = max(mu * max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3), 1e-9)
+                nu = 2.0
                 q, g, K, state = q + dq, g_new, K_new, state_new
-                mu = max(mu / 4, 1e-9)
-                accepted = True
                 break
-            mu = max(mu * 8, 1e-6)
+            mu = max(mu * nu, 1e-6)
+            nu *= 2
+            if mu > 1e12:
+                break
         if not accepted:
-            break
+            if ev.fresh(q):
+                break
+            refreeze()
+            continue
+        if ev.far_from_freeze(q) and ev.path_updates < settings.max_path_updates:
+            refreeze()
     state.iterations = done
-    state.converged = ev.converged(g)
-    if not state.converged and settings.path_derivative == "central" and settings.fallback_virtual_work:
-        # central differences of wrapping paths are noisy where a wrap switches: finish with
-        # OpenSim's virtual-work moment arms (smooth, slower) from where the solve stopped
-        from dataclasses import replace
-        log.info("equilibrium at %.2f deg stalled at residual %.3g: continuing with virtual-work moment arms",
-                 np.rad2deg(flexion_rad), float(np.max(np.abs(g))))
-        state = solve_equilibrium(knee, flexion_rad, q, loads, replace(settings, path_derivative="virtual_work"),
-                                  raise_on_failure=False)
-        g = state.residual
-    if not state.converged and settings.fallback_virtual_work and not settings._retried:
+    state.converged = ev.converged(g) and ev.fresh(q)
+    state.path_updates = ev.path_updates
+    state.frozen_paths = ev.frozen_paths + (((ev._hessian_flexion, ev._hessians),) if ev._hessians is not None
+                                            else (None,)) if ev.frozen_paths is not None else None
+    if not state.converged and settings.retry_toggled_geometric and not settings._retried:
         # the geometric term holds a patella pulled by straight muscles but can slow a solve where
         # wrapping paths dominate: retry once with it toggled
         from dataclasses import replace
@@ -421,6 +512,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                                   replace(settings, geometric_stiffness=not settings.geometric_stiffness,
                                           _retried=True), raise_on_failure=False)
         if retry.converged or np.max(np.abs(retry.residual)) < np.max(np.abs(state.residual)):
+            retry.path_updates += state.path_updates
             state = retry
             g = state.residual
     if not state.converged and raise_on_failure:

@@ -17,7 +17,8 @@ import numpy as np
 
 from ..ms.kinematics import body_transforms, coordinate_values, joint_transform, rigid_inverse
 from ..ms.osim import GeometryPath, OsimModel
-from ..ms.paths import PathSet
+from ..ms.paths import PathSet, wrap_record
+from ..ms.wrapping import MANDATORY_WRAP, WRAPPED, wrap_cylinder, wrap_ellipsoid, wrap_sphere, wrap_torus
 
 
 def is_polyline(path: GeometryPath) -> bool:
@@ -59,6 +60,163 @@ class KneePoses:
         return poses
 
 
+def is_single_wrap(model: OsimModel, path: GeometryPath) -> bool:
+    """Fixed points only, exactly one wrap, on an active surface."""
+    return (len(path.wraps) == 1 and all(p.type == "PathPoint" for p in path.points)
+            and path.wraps[0].wrap_object in model.wrap_objects
+            and model.wrap_objects[path.wraps[0].wrap_object].active)
+
+
+def _local_point(pt) -> np.ndarray:
+    return pt.frame_in_body[:3, :3] @ pt.location + pt.frame_in_body[:3, 3]
+
+
+class FrozenPaths:
+    """Lengths of polylines through body-fixed points plus a constant per path, vectorised.
+
+    ``local`` (n, k, 3) points in their bodies, ``body_index`` (n, k) into ``bodies``,
+    ``valid`` (n, k - 1) the segments that count (padding and the surface part of a wrap are
+    not), ``constant_m`` (n,) the surface lengths. :meth:`lengths` (m poses) -> (m, n).
+    """
+
+    def __init__(self, bodies: list[str], local: np.ndarray, body_index: np.ndarray, valid: np.ndarray,
+                 constant_m: np.ndarray):
+        self.bodies, self.local, self.body_index = bodies, local, body_index
+        self.valid, self.constant_m = valid, constant_m
+        self.n = local.shape[0]
+        # the points of each body, as flat indices into (n * k)
+        flat_body = body_index.reshape(-1)
+        self._by_body = [(b, np.flatnonzero(flat_body == i)) for i, b in enumerate(bodies)]
+        self._flat_local = local.reshape(-1, 3)
+
+    def points(self, poses: dict[str, np.ndarray]) -> np.ndarray:
+        """Ground positions (m, n_paths, k, 3)."""
+        m = next(iter(poses.values())).shape[0]
+        out = np.empty((m, self._flat_local.shape[0], 3))
+        for b, idx in self._by_body:
+            T = poses[b]
+            out[:, idx] = self._flat_local[idx] @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+        return out.reshape(m, self.n, -1, 3)
+
+    def lengths(self, poses: dict[str, np.ndarray]) -> np.ndarray:
+        m = next(iter(poses.values())).shape[0]
+        if self.n == 0:
+            return np.zeros((m, 0))
+        seg = np.linalg.norm(np.diff(self.points(poses), axis=2), axis=-1)
+        return (seg * self.valid).sum(axis=-1) + self.constant_m
+
+    @classmethod
+    def from_items(cls, items: list[list[tuple[str, np.ndarray]]], surface: list[list[bool]],
+                   constant_m: np.ndarray) -> "FrozenPaths":
+        """From per path lists of (body, local point) and per segment flags (True: surface part)."""
+        bodies = sorted({b for path in items for b, _ in path})
+        index = {b: i for i, b in enumerate(bodies)}
+        k = max((len(p) for p in items), default=2)
+        n = len(items)
+        local = np.zeros((n, k, 3))
+        body_index = np.zeros((n, k), dtype=int)
+        valid = np.zeros((n, k - 1), dtype=bool)
+        for i, path in enumerate(items):
+            for j, (b, x) in enumerate(path):
+                local[i, j], body_index[i, j] = x, index[b]
+            local[i, len(path):] = local[i, len(path) - 1]
+            body_index[i, len(path):] = body_index[i, len(path) - 1]
+            valid[i, :len(path) - 1] = ~np.asarray(surface[i], dtype=bool)
+        return cls(bodies, local, body_index, valid, np.asarray(constant_m, float))
+
+
+class SingleWrapPaths:
+    """Paths of fixed ``PathPoint``s over one wrap surface, wrapped for all paths at once.
+
+    OpenSim's single-wrap rule (``GeometryPath::applyWrapObjects`` with one wrap; the same as
+    :class:`kneeflow.ms.paths.PathSet`): of the segments within the wrap's point range, the first
+    that must wrap (``mandatoryWrap``) is wrapped, else the one whose wrap adds the least length;
+    the tangent points enter the path and the surface length between them is added.
+    :meth:`evaluate` returns the lengths at one pose and the :class:`FrozenPaths` items of the
+    current paths.
+    """
+
+    def __init__(self, osim: OsimModel, paths: list[GeometryPath], names: list[str]):
+        self.n = len(paths)
+        self.paths = paths
+        self.records = [wrap_record(osim, p.wraps[0], len(p.points), nm) for p, nm in zip(paths, names)]
+        self.point_bodies = [[pt.body for pt in p.points] for p in paths]
+        self.local = [np.array([_local_point(pt) for pt in p.points]) for p in paths]
+        self.raw = FrozenPaths.from_items([list(zip(b, x)) for b, x in zip(self.point_bodies, self.local)],
+                                          [[False] * (len(b) - 1) for b in self.point_bodies], np.zeros(self.n))
+        # candidate segments (path, segment) grouped by surface type
+        self.groups: dict[str, dict] = {}
+        for i, w in enumerate(self.records):
+            g = self.groups.setdefault(w.obj.type, {"path": [], "segment": []})
+            for seg in range(w.start, w.end):
+                g["path"].append(i)
+                g["segment"].append(seg)
+        for g in self.groups.values():
+            g["path"] = np.array(g["path"], dtype=int)
+            g["segment"] = np.array(g["segment"], dtype=int)
+
+    def evaluate(self, poses: dict[str, np.ndarray], row: int = 0):
+        """Lengths (n,) at pose ``row`` of ``poses`` and, per path, the current path items
+        [(body, local point)], surface flags per segment and the surface length."""
+        one = {b: T[row:row + 1] for b, T in poses.items()}
+        X = self.raw.points(one)[0]                                          # (n, k, 3) ground
+        straight = self.raw.lengths(one)[0]
+        best_change = np.zeros(self.n)
+        chosen: list = [None] * self.n
+        for wtype, g in self.groups.items():
+            recs = [self.records[i] for i in g["path"]]
+            Tw = np.stack([poses[w.obj.body][row] @ w.obj.transform for w in recs])
+            a = X[g["path"], g["segment"]]
+            b = X[g["path"], g["segment"] + 1]
+            R, o = Tw[:, :3, :3], Tw[:, :3, 3]
+            la = np.einsum("nji,nj->ni", R, a - o)
+            lb = np.einsum("nji,nj->ni", R, b - o)
+            quad = (np.array([w.axis for w in recs]), np.array([w.sign for w in recs]))
+            if wtype == "WrapEllipsoid":
+                sol = wrap_ellipsoid(la, lb, np.array([w.obj.dimensions["radii"] for w in recs]), quad,
+                                     np.array([w.method for w in recs]))
+            elif wtype == "WrapCylinder":
+                sol = wrap_cylinder(la, lb, np.array([w.obj.dimensions["radius"] for w in recs]),
+                                    np.array([w.obj.dimensions["length"] for w in recs]), quad)
+            elif wtype == "WrapSphere":
+                sol = wrap_sphere(la, lb, np.array([w.obj.dimensions["radius"] for w in recs]), quad)
+            else:
+                sol = wrap_torus(la, lb, np.array([w.obj.dimensions["inner_radius"] for w in recs]),
+                                 np.array([w.obj.dimensions["outer_radius"] for w in recs]), quad)
+            change = (np.linalg.norm(la - sol.r1, axis=1) + sol.length + np.linalg.norm(sol.r2 - lb, axis=1)
+                      - np.linalg.norm(lb - la, axis=1))
+            # per path: the first mandatory wrap, else the least length increase among wrapped
+            for e, (i, s) in enumerate(zip(g["path"], g["segment"])):
+                code = sol.code[e]
+                current = chosen[i]
+                if current is not None and current[0] == "mandatory":
+                    continue
+                if code == MANDATORY_WRAP:
+                    chosen[i] = ("mandatory", e, s, wtype)
+                    best_change[i] = change[e]
+                elif code == WRAPPED and not np.isnan(change[e]) and (current is None or change[e] < best_change[i]):
+                    chosen[i] = ("wrapped", e, s, wtype)
+                    best_change[i] = change[e]
+            g["solution"] = sol
+        lengths = straight + np.where([c is not None for c in chosen], best_change, 0.0)
+        items, surface, constant = [], [], np.zeros(self.n)
+        for i in range(self.n):
+            path = list(zip(self.point_bodies[i], self.local[i]))
+            flags = [False] * (len(path) - 1)
+            if chosen[i] is not None:
+                _, e, s, wtype = chosen[i]
+                sol, w = self.groups[wtype]["solution"], self.records[i]
+                M = w.obj.transform
+                r1 = M[:3, :3] @ sol.r1[e] + M[:3, 3]
+                r2 = M[:3, :3] @ sol.r2[e] + M[:3, 3]
+                path = path[:s + 1] + [(w.obj.body, r1), (w.obj.body, r2)] + path[s + 1:]
+                flags = flags[:s] + [False, True, False] + flags[s + 1:]
+                constant[i] = float(sol.length[e])
+            items.append(path)
+            surface.append(flags)
+        return lengths, items, surface, constant
+
+
 class PolylinePaths:
     """Lengths of fixed-point, non-wrapping paths from body poses, vectorised over poses and paths."""
 
@@ -97,29 +255,87 @@ class PolylinePaths:
 
 
 class KneePathLengths:
-    """Lengths (m, n_paths) of a list of paths, polylines here and the rest through a PathSet."""
+    """Lengths (m, n_paths) of a list of paths: polylines and single-wrap paths here, the rest
+    through a PathSet. Point locations are read when the object is made (rebuild it, through
+    :meth:`KneeModel.finalize`, after editing attachments)."""
 
     def __init__(self, osim: OsimModel, paths: list[GeometryPath], names: list[str]):
         self.osim = osim
         self.poly = [i for i, p in enumerate(paths) if is_polyline(p)]
-        self.other = [i for i, p in enumerate(paths) if not is_polyline(p)]
+        self.wrap = [i for i, p in enumerate(paths) if not is_polyline(p) and is_single_wrap(osim, p)]
+        self.other = [i for i, p in enumerate(paths) if i not in self.poly and i not in self.wrap]
         self.n = len(paths)
+        self.names = list(names)
+        self.paths = list(paths)
         self.polylines = PolylinePaths([paths[i] for i in self.poly])
+        self.single_wrap = SingleWrapPaths(osim, [paths[i] for i in self.wrap], [names[i] for i in self.wrap]) \
+            if self.wrap else None
         self.pathset = PathSet(osim, [paths[i] for i in self.other], [names[i] for i in self.other]) \
             if self.other else None
+        self.wrap_pathset = PathSet(osim, [paths[i] for i in self.wrap], [names[i] for i in self.wrap]) \
+            if self.wrap else None
 
     def lengths(self, poses: dict[str, np.ndarray], Q: np.ndarray | None) -> np.ndarray:
+        """Exact lengths at every pose of the batch (wrapping through the PathSet)."""
         m = next(iter(poses.values())).shape[0]
         out = np.empty((m, self.n))
         if self.poly:
             out[:, self.poly] = self.polylines.lengths(poses)
+        if self.wrap:
+            out[:, self.wrap] = self.wrap_pathset.lengths(Q)
         if self.other:
             out[:, self.other] = self.pathset.lengths(Q)
         return out
 
     @property
     def needs_full_coordinates(self) -> bool:
-        return bool(self.other)
+        return bool(self.other or self.wrap)
+
+    def freeze(self, poses: dict[str, np.ndarray], Q: np.ndarray | None, row: int = 0):
+        """Exact lengths (n,) at pose ``row`` and the :class:`FrozenPaths` of the current paths."""
+        items: list = [None] * self.n
+        surface: list = [None] * self.n
+        constant = np.zeros(self.n)
+        lengths = np.empty(self.n)
+        for i, p in zip(self.poly, self.paths_of(self.poly)):
+            items[i] = [(pt.body, _local_point(pt)) for pt in p.points]
+            surface[i] = [False] * (len(p.points) - 1)
+        if self.poly:
+            lengths[self.poly] = self.polylines.lengths({b: T[row:row + 1] for b, T in poses.items()})[0]
+        if self.wrap:
+            L, its, flags, const = self.single_wrap.evaluate(poses, row)
+            lengths[self.wrap] = L
+            for k, i in enumerate(self.wrap):
+                items[i], surface[i], constant[i] = its[k], flags[k], const[k]
+        if self.other:
+            L, current = self.pathset.current_paths(Q[row])
+            lengths[self.other] = L
+            for k, i in enumerate(self.other):
+                pts, owners = current[k]
+                path, flags = [], []
+                for j, ((kind, ref), x) in enumerate(zip(owners, pts)):
+                    body = ref.body if kind == "wrap" else self.paths[i].points[ref].body
+                    path.append((body, (rigid_inverse(poses[body][row]) @ np.r_[x, 1.0])[:3]))
+                    if j:
+                        flags.append(kind == "wrap" and owners[j - 1][0] == "wrap" and owners[j - 1][1] is ref)
+                items[i], surface[i] = path, flags
+                straight = sum(np.linalg.norm(pts[j + 1] - pts[j]) for j in range(len(pts) - 1) if not flags[j])
+                constant[i] = L[k] - straight
+        return lengths, FrozenPaths.from_items(items, surface, constant)
+
+    def paths_of(self, index: list[int]) -> list[GeometryPath]:
+        return [self.paths[i] for i in index]
+
+    def freezable(self, secondary: list[str]) -> bool:
+        """Whether every path's points are fixed on bodies given the secondary coordinates (no
+        moving or conditional point driven by one of them), so that a frozen path is exact to
+        first order."""
+        for i in self.other:
+            for pt in self.paths[i].points:
+                driven = list(getattr(pt, "moving_coordinates", None) or []) + [getattr(pt, "coordinate", None)]
+                if any(c in secondary for c in driven if c):
+                    return False
+        return True
 
 
 def secondary_values(osim: OsimModel, posture_q: np.ndarray, names: list[str], flexion: str,

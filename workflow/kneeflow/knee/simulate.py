@@ -43,8 +43,9 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
         else:
             guess = q_start
         start = time.perf_counter()
+        frozen = result.states[-1].frozen_paths if result.states else None
         try:
-            state = solve_equilibrium(knee, flexion, guess, loads, settings)
+            state = solve_equilibrium(knee, flexion, guess, loads, settings, frozen_paths=frozen)
         except EquilibriumError:
             if guess is None or not previous:
                 raise
@@ -60,9 +61,9 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
         result.states.append(state)
         result.labels.append(label)
         result.seconds.append(elapsed)
-        log.info("%s frame %d/%d (%s): %d iterations, %.2f s, max residual %.3g", name, k + 1, n,
-                 ", ".join(f"{a}={b:g}" for a, b in label.items()), state.iterations, elapsed,
-                 float(np.max(np.abs(state.residual))))
+        log.info("%s frame %d/%d (%s): %d iterations, %d path updates, %.3f s, max residual %.3g", name, k + 1,
+                 n, ", ".join(f"{a}={b:g}" for a, b in label.items()), state.iterations, state.path_updates,
+                 elapsed, float(np.max(np.abs(state.residual))))
     return result
 
 

@@ -84,7 +84,7 @@ class _Path:
     wraps: list[_Wrap]
 
 
-def _wrap_record(model: OsimModel, pw, npts: int, where: str) -> _Wrap:
+def wrap_record(model: OsimModel, pw, npts: int, where: str) -> _Wrap:
     if pw.wrap_object not in model.wrap_objects:
         raise ValueError(f"{where}: PathWrap refers to wrap object {pw.wrap_object!r}, which the model "
                          f"does not have (it has {', '.join(model.wrap_objects) or 'none'})")
@@ -128,7 +128,7 @@ class PathSet:
             if len(gp.points) < 2:
                 raise ValueError(f"{self.names[ip]}: a path needs at least two points, has {len(gp.points)}")
             cond = [k for k, p in enumerate(gp.points) if p.type == "ConditionalPathPoint"]
-            wraps = [_wrap_record(model, pw, len(gp.points), self.names[ip]) for pw in gp.wraps]
+            wraps = [wrap_record(model, pw, len(gp.points), self.names[ip]) for pw in gp.wraps]
             self._compiled.append(_Path(npts=len(gp.points), conditional=cond, wraps=wraps))
             for k, p in enumerate(gp.points):
                 if p.type == "MovingPathPoint":
@@ -187,6 +187,15 @@ class PathSet:
         """
         out, single, _ = self._evaluate(q, subset, record=False)
         return out[0] if single else out
+
+    def current_paths(self, q):
+        """The current paths at one pose: lengths (n_paths,) and, per path, (points (k, 3) in
+        ground, owners), owners[j] = ("point", i) for PathPointSet point i or ("wrap", WrapObject)
+        for a tangent point (two consecutive points of one wrap bound its surface part)."""
+        out, _, rec = self._evaluate(q, None, record=True)
+        if out.shape[0] != 1:
+            raise ValueError("current_paths: give one pose")
+        return out[0], [(rec[ip][0][1][0], rec[ip][0][2]) for ip in range(len(self.paths))]
 
     def _evaluate(self, q, subset, record):
         """Lengths (n, n_paths), whether one pose was given, and (if ``record``) the current paths.
