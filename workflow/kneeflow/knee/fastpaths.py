@@ -7,8 +7,22 @@ simulation) times the joint transforms of the tibiofemoral and patellofemoral jo
 (:func:`kneeflow.ms.kinematics.joint_transform`, OpenSim ``CustomJoint`` semantics), computed for
 the whole batch at once. Paths made only of fixed ``PathPoint``s with no wrap surface (most
 ligament strands, some muscles) are polylines whose lengths are evaluated here directly from
-those poses; every other path (wrapping, conditional or moving points) goes through the shared
-OpenSim path evaluator (:class:`kneeflow.ms.paths.PathSet`) on full model coordinates.
+those poses; paths of fixed points over one wrap surface (DM's MCL, capsule, patellar tendon,
+quadriceps and gastrocnemius) are wrapped here too, all segments of one surface type in one
+vectorised call of :mod:`kneeflow.ms.wrapping` (OpenSim's single-wrap rule, as
+:class:`kneeflow.ms.paths.PathSet`); every other path (several wraps, conditional or moving
+points) goes through the shared path evaluator on full model coordinates.
+
+:class:`FrozenPaths` is what the equilibrium iterates on: the current paths at a pose, wrap
+tangent points included, as polylines of body-fixed points plus the constant surface length
+between each wrap's tangent points. Its length equals the path's at that pose and its derivative
+is OpenSim's virtual-work one (``MomentArmSolver``: wrap points held on their surface's body), so
+its central differences are smooth and cheap. Away from that pose it differs from the exact
+length to second order where the wrap's tangent points make the path locally shortest, and to
+first order where OpenSim's do not (DM's posterior capsule strands on their ellipsoid: ~0.5 mm
+between the virtual-work moment arm and the length derivative, as for the gracilis in the
+musculoskeletal stage); the equilibrium refreezes until the residual at a fresh freeze, which
+is OpenSim's generalized force, is within tolerance.
 """
 
 from __future__ import annotations
