@@ -108,3 +108,30 @@ def test_energy_is_the_integral_of_the_force():
         h = 1e-9
         de = (model.energy(d + h) - model.energy(d - h)) / (2 * h)
         np.testing.assert_allclose(de, model.pressure(d) * model.areas_m2, rtol=1e-5)
+
+
+def test_skipping_triangles_far_from_contact_changes_nothing():
+    """Along a path of poses, the model (which looks up only triangles whose depth bound from the
+    last pose says they may touch) gives exactly the pressures and forces of a fresh model that
+    looks every triangle up, including after a jump beyond the reference distance."""
+    casting = _plane(size_m=0.03, n=120)
+    R = 0.03
+    sdf = SignedDistanceGrid(trimesh.creation.icosphere(subdivisions=5, radius=R), spacing_m=0.5e-3,
+                             margin_m=1e-3, band_m=3e-3)
+    model = ElasticFoundationContact(casting, sdf, Layer(E, NU, H))
+    rng = np.random.default_rng(3)
+    skipped = 0
+    for k in range(12):
+        T = np.eye(4)
+        angle = 0.02 * rng.normal()
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ np.array([[1, 0, 0], [0, np.cos(angle), -np.sin(angle)],
+                                                            [0, np.sin(angle), np.cos(angle)]])
+        T[:3, 3] = [1e-3 * rng.normal(), 1e-3 * rng.normal(), -R + 0.1e-3 + (0.1e-3 * k if k < 10 else 8e-3)]
+        bound = model._depth_bound(T)
+        skipped += int((bound <= -model.cull_margin_m).sum())
+        culled = model.evaluate(T)
+        fresh = ElasticFoundationContact(casting, sdf, Layer(E, NU, H)).evaluate(T)
+        np.testing.assert_array_equal(culled.pressure_pa, fresh.pressure_pa)
+        np.testing.assert_array_equal(culled.triangle_force_n, fresh.triangle_force_n)
+        assert np.all(culled.depth_m >= fresh.depth_m - 1e-15)     # exact, or an upper bound
+    assert skipped > 0

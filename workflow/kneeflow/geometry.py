@@ -143,7 +143,8 @@ class SignedDistanceGrid:
     region that can come into contact) plus ``margin_m`` with spacing ``spacing_m``, in the
     mesh's own frame. Node values are exact signed distances (:meth:`SurfaceQuery.signed_distance`)
     clipped to +-``band_m``: nodes farther than the band from the surface hold +-band only
-    (contact never needs more). Lookups (:meth:`__call__`) are vectorised and O(1) per point;
+    (contact never needs more), with the sign of their side (one exact signed distance per
+    connected region of such nodes), so the field stays 1-Lipschitz at the nodes. Lookups (:meth:`__call__`) are vectorised and O(1) per point;
     points outside the grid read the nearest grid value plus their distance to the grid. Trilinear interpolation of a distance
     field errs by about spacing^2 / (8 R) for a surface of radius R (0.5 mm, R = 20 mm: 1.6 um).
     """
@@ -168,6 +169,19 @@ class SignedDistanceGrid:
         centroid_distance, _ = query.tree.query(nodes, k=1, distance_upper_bound=self.band_m + query.max_edge_m)
         near = np.isfinite(centroid_distance)
         values[near] = np.clip(query.signed_distance(nodes[near]), -self.band_m, self.band_m)
+        # the far nodes form regions separated by the band, each wholly inside or outside the
+        # surface: one exact signed distance per region gives its sign
+        from scipy import ndimage
+        regions, count = ndimage.label(~near.reshape(self.shape))
+        if count:
+            flat = regions.reshape(-1)
+            first = ndimage.minimum_position(np.arange(flat.size).reshape(self.shape), regions,
+                                             index=np.arange(1, count + 1))
+            firsts = np.array([np.ravel_multi_index(f, self.shape) for f in first])
+            signs = np.sign(query.signed_distance(nodes[firsts]))
+            signs[signs == 0] = 1.0
+            far = flat > 0
+            values[far] = self.band_m * signs[flat[far] - 1]
         self.values_m = values.reshape(self.shape)
 
     @classmethod
@@ -183,6 +197,7 @@ class SignedDistanceGrid:
         digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
         digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
         digest.update(repr(sorted(kwargs.items())).encode())
+        digest.update(b"signed far field v2")            # grids before the far-field sign are stale
         path = folder / f"sdf-{digest.hexdigest()[:24]}.npz"
         if path.is_file():
             try:

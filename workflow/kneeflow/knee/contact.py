@@ -188,12 +188,43 @@ class ElasticFoundationContact:
         would make the force exactly conservative, but a trilinear field's gradient jumps across
         grid cells, and the force with it; the normal keeps the force continuous in the pose.
         """
-        points = transform_points(casting_to_target, self.centres_m)
-        depth_m = -self.target(points)
-        pressure = self.pressure(depth_m)
-        force = -(pressure * self.areas_m2)[:, None] * self.normals
+        X = np.asarray(casting_to_target, float)
+        depth_m = self._depth_bound(X)
+        near = np.flatnonzero(depth_m > -self.cull_margin_m)
+        depth_m[near] = -self.target(transform_points(X, self.centres_m[near]))
+        self._reference = (X.copy(), depth_m.copy())
+        pressure = np.zeros(len(self.centres_m))
+        force = np.zeros((len(self.centres_m), 3))
+        pressure[near] = self.pressure(depth_m[near])
+        force[near] = -(pressure[near] * self.areas_m2[near])[:, None] * self.normals[near]
         return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
                              triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
+
+    #: triangles whose depth is bounded below -``cull_margin_m`` are not looked up (m); a pose
+    #: further than ``cull_reference_m`` from the last one evaluated looks every triangle up
+    cull_margin_m = 1.0e-4
+    cull_reference_m = 5.0e-3
+
+    def _depth_bound(self, X: np.ndarray) -> np.ndarray:
+        """An upper bound of every triangle's depth at X (+inf: unknown, look it up), from the
+        depths (or bounds) at the last pose evaluated: between two poses a casting point moves by
+        at most s = |dR c_mean + dt| + ||dR||_2 r_max, and the trilinear distance field changes by
+        at most sqrt(3) s (each partial derivative is a mean of the samples' differences along its
+        axis, each at most one spacing). Triangles far out of contact are then skipped until
+        their bound says they may touch; those in contact are always looked up exactly."""
+        n = len(self.centres_m)
+        reference = getattr(self, "_reference", None)
+        if reference is None:
+            return np.full(n, np.inf)
+        if not hasattr(self, "_centre_m"):
+            self._centre_m = self.centres_m.mean(axis=0)
+            self._radius_m = float(np.linalg.norm(self.centres_m - self._centre_m, axis=1).max())
+        D = X - reference[0]
+        shift = float(np.linalg.norm(D[:3, :3] @ self._centre_m + D[:3, 3])
+                      + np.linalg.norm(D[:3, :3], 2) * self._radius_m)
+        if shift > self.cull_reference_m:
+            return np.full(n, np.inf)
+        return reference[1] + np.sqrt(3.0) * shift
 
     def contact_stiffness(self, result: ContactResult, casting_to_target: np.ndarray, dX_dq: np.ndarray,
                           *, geometric: bool = True) -> np.ndarray:

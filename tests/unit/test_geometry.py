@@ -1,0 +1,50 @@
+"""Signed distance grids: exact values near the surface, signed far field, trilinear gradient."""
+
+import numpy as np
+import trimesh
+
+from kneeflow.geometry import SignedDistanceGrid
+
+
+def _sphere_grid(band_m=2e-3):
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.02)
+    return SignedDistanceGrid(mesh, spacing_m=1e-3, margin_m=3e-3, band_m=band_m)
+
+
+def test_values_near_the_surface_are_signed_distances():
+    grid = _sphere_grid(band_m=4e-3)             # every cell corner of the points within the band
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = 0.02 + rng.uniform(-1.5e-3, 1.5e-3, 200)
+    values = grid(directions * radii[:, None])
+    # trilinear error ~ h^2 / (8 R) plus the faceting of the icosphere (~4 um)
+    np.testing.assert_allclose(values, radii - 0.02, atol=3e-5)
+
+
+def test_far_nodes_carry_the_sign_of_their_side():
+    """Deep inside reads -band, far outside +band, and no node value jumps by more than the
+    spacing to a neighbour (the field is 1-Lipschitz at the nodes)."""
+    grid = _sphere_grid(band_m=2e-3)
+    assert grid(np.zeros((1, 3)))[0] == -grid.band_m
+    assert grid(np.array([[0.0225, 0.0, 0.0]]))[0] > 0
+    corner = grid.origin_m + 0.5 * grid.spacing_m
+    assert grid(corner[None])[0] == grid.band_m
+    v = grid.values_m
+    for axis in range(3):
+        assert np.abs(np.diff(v, axis=axis)).max() <= grid.spacing_m * (1 + 1e-9)
+
+
+def test_gradient_is_the_derivative_of_the_trilinear_field():
+    grid = _sphere_grid()
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.021, 0.021, size=(300, 3))
+    _, gradient = grid(points, gradient=True)
+    h = 1e-7
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = h
+        numeric = (grid(points + e) - grid(points - e)) / (2 * h)
+        # cell faces make the derivative one-sided at a few points: compare the bulk
+        close = np.abs(numeric - gradient[:, axis]) < 1e-6
+        assert close.mean() > 0.97
