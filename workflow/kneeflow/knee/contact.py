@@ -150,13 +150,14 @@ class ElasticFoundationContact:
         self.target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m) \
             if isinstance(target, trimesh.Trimesh) else target
         self.layers = [casting_layer] + ([target_layer] if target_layer is not None else [])
+        #: sum of h / K over the layers (m/Pa): the linear law's p = d / compliance
+        self.compliance_m_per_pa = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
 
     def pressure(self, depth_m: np.ndarray) -> np.ndarray:
         """Pressure (Pa) for depths (m; positive = overlap, zero or negative = no contact)."""
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
         if self.law == "linear":
-            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
-            return d / compliance
+            return d / self.compliance_m_per_pa
         if len(self.layers) == 1:
             layer = self.layers[0]
             ratio = np.minimum(d / layer.thickness_m, 1 - 1e-9)
@@ -197,8 +198,11 @@ class ElasticFoundationContact:
         force = np.zeros((len(self.centres_m), 3))
         pressure[near] = self.pressure(depth_m[near])
         force[near] = -(pressure[near] * self.areas_m2[near])[:, None] * self.normals[near]
+        loaded = near[pressure[near] > 0]
+        energy = float(self.energy(depth_m[loaded], loaded).sum()) if len(loaded) else 0.0
         return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
-                             triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m)
+                             triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m,
+                             extra={"energy_j": energy})
 
     #: triangles whose depth is bounded below -``cull_margin_m`` are not looked up (m); a pose
     #: further than ``cull_reference_m`` from the last one evaluated looks every triangle up
@@ -221,7 +225,7 @@ class ElasticFoundationContact:
             self._radius_m = float(np.linalg.norm(self.centres_m - self._centre_m, axis=1).max())
         D = X - reference[0]
         shift = float(np.linalg.norm(D[:3, :3] @ self._centre_m + D[:3, 3])
-                      + np.linalg.norm(D[:3, :3], 2) * self._radius_m)
+                      + np.linalg.norm(D[:3, :3]) * self._radius_m)       # Frobenius >= spectral norm
         if shift > self.cull_reference_m:
             return np.full(n, np.inf)
         return reference[1] + np.sqrt(3.0) * shift
@@ -271,8 +275,7 @@ class ElasticFoundationContact:
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
         loaded = np.asarray(depth_m) > 0
         if self.law == "linear":
-            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
-            return np.where(loaded, 1.0 / compliance, 0.0)
+            return np.where(loaded, 1.0 / self.compliance_m_per_pa, 0.0)
         if len(self.layers) == 1:
             layer = self.layers[0]
             r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
@@ -280,20 +283,21 @@ class ElasticFoundationContact:
         h = 1e-9
         return np.where(loaded, (self.pressure(d + h) - self.pressure(np.maximum(d - h, 0.0))) / (2 * h), 0.0)
 
-    def energy(self, depth_m: np.ndarray) -> np.ndarray:
+    def energy(self, depth_m: np.ndarray, triangles: np.ndarray | None = None) -> np.ndarray:
         """Stored energy per triangle (J): A times the integral of the pressure over depth.
 
         One linear layer: A K d^2 / (2 h); one nonlinear layer: A K h ((1 - r) ln(1 - r) + r),
         r = d / h; two nonlinear layers: trapezoidal integration of :meth:`pressure`.
+        ``triangles``: the triangles the depths belong to (default: all).
         """
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
+        areas = self.areas_m2 if triangles is None else self.areas_m2[triangles]
         if self.law == "linear":
-            compliance = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
-            return self.areas_m2 * d * d / (2 * compliance)
+            return areas * d * d / (2 * self.compliance_m_per_pa)
         if len(self.layers) == 1:
             layer = self.layers[0]
             r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
-            return self.areas_m2 * layer.modulus_pa * layer.thickness_m * ((1 - r) * np.log1p(-r) + r)
+            return areas * layer.modulus_pa * layer.thickness_m * ((1 - r) * np.log1p(-r) + r)
         steps = np.linspace(0.0, 1.0, 65)
         values = np.stack([self.pressure(d * t) for t in steps])
-        return self.areas_m2 * d * np.trapezoid(values, steps, axis=0)
+        return areas * d * np.trapezoid(values, steps, axis=0)

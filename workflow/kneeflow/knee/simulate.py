@@ -1,8 +1,8 @@
 """Knee simulations on a :class:`~kneeflow.knee.model.KneeModel`: passive flexion and laxity tests.
 
 Each simulation is a sequence of quasi-static equilibria (:func:`~kneeflow.knee.equilibrium.solve_equilibrium`)
-at prescribed flexion angles, warm-started from the previous frame (linear extrapolation of the
-last two), and returns a :class:`SimulationResult` with one row per frame.
+at prescribed flexion angles, warm-started from the previous frames (quadratic extrapolation of
+the last three), and returns a :class:`SimulationResult` with one row per frame.
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
     previous: list[np.ndarray] = []
     n = len(flexions_rad)
     for k, (flexion, loads, label) in enumerate(zip(flexions_rad, loads_per_frame, labels)):
-        if len(previous) >= 2:
+        if len(previous) >= 3:            # quadratic extrapolation (equal flexion steps)
+            guess = 3 * previous[-1] - 3 * previous[-2] + previous[-3]
+        elif len(previous) >= 2:
             guess = 2 * previous[-1] - previous[-2]
         elif previous:
             guess = previous[-1]
