@@ -6,6 +6,8 @@ trochlea) and the knee model (signed distance fields for contact). Plain trimesh
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import trimesh
 
@@ -136,6 +138,29 @@ class SurfaceQuery:
         return np.where(side < 0, -distance, distance)
 
 
+def cache_path(prefix: str, parts, cache_dir=None):
+    """A file path in the on-disk cache (``cache_dir``, default ``$KNEEFLOW_CACHE`` or
+    ``~/.cache/kneeflow``) named by ``prefix`` and a SHA-256 of ``parts`` (arrays, str, bytes).
+    Cached results are pure functions of their inputs: the key must name everything they depend on."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    folder = Path(cache_dir or os.environ.get("KNEEFLOW_CACHE") or Path.home() / ".cache" / "kneeflow")
+    digest = hashlib.sha256()
+    for part in parts:
+        if isinstance(part, np.ndarray) or isinstance(part, (list, tuple)):
+            array = np.ascontiguousarray(part)
+            digest.update(str(array.dtype).encode() + str(array.shape).encode())
+            digest.update(array.tobytes())
+        elif isinstance(part, bytes):
+            digest.update(part)
+        else:
+            digest.update(str(part).encode())
+        digest.update(b"|")
+    return folder / f"{prefix}-{digest.hexdigest()[:24]}.npz"
+
+
 class SignedDistanceGrid:
     """A signed distance field (m) of a surface sampled once on a regular grid, trilinear lookups.
 
@@ -188,17 +213,8 @@ class SignedDistanceGrid:
     def cached(cls, mesh: trimesh.Trimesh, cache_dir=None, **kwargs) -> "SignedDistanceGrid":
         """The grid of ``mesh`` from an on-disk cache keyed by the mesh and settings (built and
         stored on a miss). ``cache_dir``: default ``$KNEEFLOW_CACHE`` or ``~/.cache/kneeflow``."""
-        import hashlib
-        import os
-        from pathlib import Path
-
-        folder = Path(cache_dir or os.environ.get("KNEEFLOW_CACHE") or Path.home() / ".cache" / "kneeflow")
-        digest = hashlib.sha256()
-        digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
-        digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
-        digest.update(repr(sorted(kwargs.items())).encode())
-        digest.update(b"signed far field v2")            # grids before the far-field sign are stale
-        path = folder / f"sdf-{digest.hexdigest()[:24]}.npz"
+        path = cache_path("sdf", [mesh.vertices, mesh.faces, repr(sorted(kwargs.items())), "signed far field v2"],
+                          cache_dir)
         if path.is_file():
             try:
                 data = np.load(path)
@@ -213,7 +229,7 @@ class SignedDistanceGrid:
                 pass  # unreadable cache entry: rebuild
         grid = cls(mesh, **kwargs)
         try:
-            folder.mkdir(parents=True, exist_ok=True)
+            path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.stem}-{os.getpid()}.npz")
             np.savez(tmp, values_m=grid.values_m, origin_m=grid.origin_m, spacing_m=grid.spacing_m,
                      band_m=grid.band_m)

@@ -251,6 +251,40 @@ def tetrahedralize(solid: trimesh.Trimesh, max_size_m: float, local_sizes_m: np.
                        + ("" if resurface_mode in ("auto", True) else "; try resurface_mode='auto'"))
 
 
+def cached_tetrahedralize(solid: trimesh.Trimesh, max_size_m: float, local_sizes_m: np.ndarray | None = None,
+                          grading: float = 0.3, resurface_mode: str | bool = "auto",
+                          resurface_spacing_m: float | None = None):
+    """:func:`tetrahedralize` through the on-disk cache (:func:`kneeflow.geometry.cache_path`),
+    keyed by the surface, every meshing setting and the Netgen version: a knee's insert is meshed
+    once, and every later run (a design of experiments, a rerun) reads the same mesh."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from ..geometry import cache_path
+    try:
+        netgen_version = version("netgen-mesher")
+    except PackageNotFoundError:
+        netgen_version = "unknown"
+    sizes = np.zeros((0, 4)) if local_sizes_m is None else np.asarray(local_sizes_m, float)
+    path = cache_path("tets", [solid.vertices, solid.faces, sizes, repr((float(max_size_m), float(grading),
+                                                                           resurface_mode, resurface_spacing_m)),
+                               netgen_version])
+    if path.is_file():
+        try:
+            data = np.load(path)
+            return data["points_m"], data["tets"]
+        except (OSError, KeyError, ValueError):
+            pass                                    # unreadable entry: mesh again
+    points, tets = tetrahedralize(solid, max_size_m, local_sizes_m, grading, resurface_mode, resurface_spacing_m)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}-{os.getpid()}.npz")
+        np.savez(tmp, points_m=points, tets=tets)
+        os.replace(tmp, path)
+    except OSError:
+        pass                                        # a read-only cache is not an error
+    return points, tets
+
+
 # --------------------------------------------------------------------------------------------
 # The contact model
 
@@ -407,7 +441,7 @@ class FiniteElementContact:
 
         if isinstance(target, trimesh.Trimesh):
             t0 = time.perf_counter()
-            target = SignedDistanceGrid(target, spacing_m=grid_spacing_m)
+            target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m)
             self.timings_s["target_grid"] = time.perf_counter() - t0
         if not callable(target):
             raise ValueError("target must be a trimesh, a SignedDistanceGrid or a callable signed distance")
@@ -417,7 +451,8 @@ class FiniteElementContact:
         if mesh is None:
             contact_h = contact_mesh_size_m or 0.5 * mesh_size_m
             sizes = self._size_points(solid, candidates, contact_h)
-            points, tets = tetrahedralize(solid, mesh_size_m, sizes, grading, resurface_mode, resurface_spacing_m)
+            points, tets = cached_tetrahedralize(solid, mesh_size_m, sizes, grading, resurface_mode,
+                                                 resurface_spacing_m)
         else:
             points = np.asarray(mesh[0], float)
             tets = _orient_tets(points, np.asarray(mesh[1], np.int64))
