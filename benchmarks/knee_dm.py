@@ -1,7 +1,9 @@
 """Benchmark: passive flexion 0-90 deg of the DM.osim knee (implant contact) with both contact models.
 
-Writes ``benchmarks/results/knee_dm.json``: model build time (signed distance grids / FE
-factorisation), time and Newton iterations per equilibrium frame, convergence, and the peak
+Writes ``benchmarks/results/knee_dm.json``: model build time and the one-off costs per contact
+(signed distance grid, tetrahedral mesh, assembly, factorisation/condensation; grids and meshes
+come from the on-disk cache after the first run), time, Newton iterations and exact path
+evaluations per equilibrium frame, convergence, and the peak
 contact pressure, force and area of the tibiofemoral and patellofemoral contacts at 0, 30, 60
 and 90 deg for each contact model, and their difference. Limits (issue): <= 20 ms per frame with
 elastic foundation, <= 100 ms with finite element, a 91-frame passive flexion <= 10 s.
@@ -44,10 +46,22 @@ def run(contact: str, step_deg: float) -> dict:
                                   for key, v in res.summary().items() if key in ("force_n", "area_m2", "peak_pressure_pa")}
                            for name, res in state.contacts.items()}
     seconds = np.asarray(result.seconds)
+    one_off = {pair.name: {key: float(v) for key, v in getattr(pair.model, "timings_s", {}).items()}
+               for pair in knee.contacts}
+    if contact == "fe":
+        for pair in knee.contacts:
+            one_off[pair.name].update(order=pair.model.order, tetrahedra=int(len(pair.model.elements)),
+                                      pressure_nodes=int(len(pair.model.nodes)))
+    steady = seconds[5:] if len(seconds) > 10 else seconds
     iterations = np.asarray([s.iterations for s in result.states])
     return {"contact": contact, "model_build_s": build_s, "frames": len(result.states), "step_deg": step_deg,
             "passive_flexion_s": total_s, "ms_per_frame_mean": 1e3 * float(seconds.mean()),
             "ms_per_frame_max": 1e3 * float(seconds.max()),
+            "ms_per_frame_median": 1e3 * float(np.median(seconds)),
+            "ms_per_frame_after_frame_5": 1e3 * float(steady.mean()),
+            "first_frame_ms": 1e3 * float(seconds[0]),
+            "path_updates_mean": float(np.mean([s.path_updates for s in result.states])),
+            "one_off_s": one_off,
             "iterations_mean": float(iterations.mean()), "iterations_max": int(iterations.max()),
             "converged_frames": int(sum(s.converged for s in result.states)),
             "max_abs_residual": float(max(np.abs(s.residual).max() for s in result.states)),
@@ -82,6 +96,11 @@ def main(argv=None) -> int:
     figures["checks"] = {
         f"{c}_ms_per_frame": runs[c]["ms_per_frame_mean"] <= LIMITS[f"{c}_ms_per_frame"]
         for c in runs if "ms_per_frame_mean" in runs[c]}
+    figures["checks"].update({
+        f"{c}_passive_flexion_91_frames_s": runs[c]["passive_flexion_s"] <= LIMITS["passive_flexion_91_frames_s"]
+        for c in runs if "passive_flexion_s" in runs[c] and runs[c]["frames"] == 91})
+    figures["checks"].update({f"{c}_all_frames_converged": runs[c]["converged_frames"] == runs[c]["frames"]
+                              for c in runs if "frames" in runs[c]})
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(figures, indent=2) + "\n")

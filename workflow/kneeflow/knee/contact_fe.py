@@ -708,6 +708,20 @@ class FiniteElementContact:
         grown until no candidate outside it penetrates; pressure (Pa) on all pressure nodes."""
         p_ref = self.youngs_modulus_pa
         info = {"qp_solves": 0, "osqp_iterations": 0, "rebuilt": False}
+        # warm active set: the last pose's loaded nodes polished to this pose's exact solution (the
+        # primal active-set iteration of :meth:`_polish`, a few Cholesky solves for nearby poses);
+        # OSQP only when that does not end in a solution satisfying every candidate's conditions
+        if self.last_pressure is not None and np.any(self.last_pressure > 0):
+            working = np.union1d(near, np.flatnonzero(self.last_pressure > 0))
+            p_working, iterations = self._polish(working, b, self.last_pressure[working])
+            if iterations:
+                pressure = np.zeros(len(self.nodes))
+                pressure[working] = p_working
+                gap = pressure[working] @ self._C[working] - b
+                gap[working] = 0.0
+                if not np.any(gap < -1e-10 * float(np.abs(b).max())):
+                    info.update(polish_iterations=iterations, warm_active_set=True, working_set=int(len(working)))
+                    return pressure, info
         working = self._working
         if self._solver is None or not np.isin(near, working).all() or len(working) > 3 * len(near) + 64:
             # rebuild over a wider set (overlap > -2 margin), so that the next poses reuse it

@@ -455,8 +455,10 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             scale = np.max(np.abs(step) / limit)
             if scale > 1:
                 step /= scale
-            # the damped step, then (soft modes: a good direction that overshoots) 0.4 of it
-            for fraction in (1.0, 0.4):
+            # the damped step, then (soft modes: a good direction that overshoots) 0.4 of it; at
+            # large damping (a stall) backtrack further along the same direction
+            fractions = (1.0, 0.4) if mu < 1e-2 else (1.0, 0.4, 0.16, 0.064, 0.0256)
+            for fraction in fractions:
                 dq = fraction * step
                 g_new, K_new, state_new = ev.evaluate(q + dq)
                 if _DEBUG:
