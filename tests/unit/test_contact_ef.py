@@ -135,3 +135,14 @@ def test_skipping_triangles_far_from_contact_changes_nothing():
         np.testing.assert_array_equal(culled.triangle_force_n, fresh.triangle_force_n)
         assert np.all(culled.depth_m >= fresh.depth_m - 1e-15)     # exact, or an upper bound
     assert skipped > 0
+
+
+def test_variable_thickness_per_triangle():
+    """A layer thickness per triangle: p = K d / h_i on each triangle of a flat punch."""
+    casting = _plane(size_m=0.02, n=20)
+    thickness = np.linspace(0.002, 0.006, len(casting.faces))
+    model = ElasticFoundationContact(casting, lambda x: x[:, 2] - 1e-4, Layer(E, NU, thickness))
+    result = model.evaluate(np.eye(4))
+    np.testing.assert_allclose(result.pressure_pa, K * 1e-4 / thickness, rtol=1e-12)
+    with pytest.raises(ValueError, match="one value per casting triangle"):
+        ElasticFoundationContact(casting, lambda x: x[:, 2], Layer(E, NU, thickness[:-1]))

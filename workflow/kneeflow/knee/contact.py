@@ -132,7 +132,10 @@ class ElasticFoundationContact:
     """Elastic-foundation contact of a casting mesh against a rigid (or layered) target.
 
     ``casting_layer`` is the deformable layer of the casting side; ``target_layer``, when given,
-    makes it a two-layer (series) foundation. ``law`` is ``"linear"`` or ``"nonlinear"``.
+    makes it a two-layer (series) foundation. ``law`` is ``"linear"`` or ``"nonlinear"``. A
+    layer's thickness is a scalar or one value per casting triangle (variable thickness, e.g.
+    cartilage over bone as OpenSim-JAM's ``use_variable_thickness``; for the target layer, its
+    thickness where each casting triangle meets it).
     """
 
     def __init__(self, casting: trimesh.Trimesh, target: trimesh.Trimesh | SignedDistanceGrid,
@@ -150,23 +153,40 @@ class ElasticFoundationContact:
         self.target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m) \
             if isinstance(target, trimesh.Trimesh) else target
         self.layers = [casting_layer] + ([target_layer] if target_layer is not None else [])
-        #: sum of h / K over the layers (m/Pa): the linear law's p = d / compliance
-        self.compliance_m_per_pa = sum(layer.thickness_m / layer.modulus_pa for layer in self.layers)
+        n = len(self.centres_m)
+        for layer in self.layers:
+            h = np.asarray(layer.thickness_m, dtype=float)
+            if h.ndim not in (0, 1) or (h.ndim == 1 and h.shape != (n,)) or np.any(h <= 0):
+                raise ValueError(f"layer thickness must be a positive scalar or one value per casting triangle "
+                                 f"({n}), got shape {h.shape}")
 
-    def pressure(self, depth_m: np.ndarray) -> np.ndarray:
-        """Pressure (Pa) for depths (m; positive = overlap, zero or negative = no contact)."""
+    def _thickness(self, layer: Layer, triangles) -> np.ndarray | float:
+        """The layer's thickness (m) at the given casting triangles (scalar for a uniform layer)."""
+        h = np.asarray(layer.thickness_m, dtype=float)
+        if h.ndim == 0:
+            return float(h)
+        return h if triangles is None else h[triangles]
+
+    def compliance(self, triangles=None) -> np.ndarray | float:
+        """Sum of h / K over the layers (m/Pa) at the triangles: the linear law's p = d / compliance."""
+        return sum(self._thickness(layer, triangles) / layer.modulus_pa for layer in self.layers)
+
+    def pressure(self, depth_m: np.ndarray, triangles=None) -> np.ndarray:
+        """Pressure (Pa) for depths (m; positive = overlap, zero or negative = no contact) of the
+        casting ``triangles`` (indices; default all: ``depth_m`` then has one value per triangle;
+        any shape when every layer is uniform)."""
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
         if self.law == "linear":
-            return d / self.compliance_m_per_pa
+            return d / self.compliance(triangles)
         if len(self.layers) == 1:
             layer = self.layers[0]
-            ratio = np.minimum(d / layer.thickness_m, 1 - 1e-9)
+            ratio = np.minimum(d / self._thickness(layer, triangles), 1 - 1e-9)
             return -layer.modulus_pa * np.log1p(-ratio)
-        return self._two_layer_nonlinear(d)
+        return self._two_layer_nonlinear(d, triangles)
 
-    def _two_layer_nonlinear(self, d: np.ndarray) -> np.ndarray:
+    def _two_layer_nonlinear(self, d: np.ndarray, triangles=None) -> np.ndarray:
         """Equal pressure in two nonlinear layers in series: solve d1 + d2 = d per triangle (Newton on p)."""
-        (k1, h1), (k2, h2) = [(layer.modulus_pa, layer.thickness_m) for layer in self.layers]
+        (k1, h1), (k2, h2) = [(layer.modulus_pa, self._thickness(layer, triangles)) for layer in self.layers]
         # depths at or beyond h1 + h2 cannot be reached: cap them (a very large, finite pressure)
         d = np.minimum(d, (1 - 1e-9) * (h1 + h2))
         # depth of one layer at pressure p: h (1 - exp(-p / K)); total is monotone in p
@@ -196,7 +216,7 @@ class ElasticFoundationContact:
         self._reference = (X.copy(), depth_m.copy())
         pressure = np.zeros(len(self.centres_m))
         force = np.zeros((len(self.centres_m), 3))
-        pressure[near] = self.pressure(depth_m[near])
+        pressure[near] = self.pressure(depth_m[near], near)
         force[near] = -(pressure[near] * self.areas_m2[near])[:, None] * self.normals[near]
         loaded = near[pressure[near] > 0]
         energy = float(self.energy(depth_m[loaded], loaded).sum()) if len(loaded) else 0.0
@@ -263,25 +283,28 @@ class ElasticFoundationContact:
         f = force @ X[:3, :3].T
         size = np.linalg.norm(f, axis=1, keepdims=True)
         direction = np.divide(f, size, out=np.zeros_like(f), where=size > 0)
-        weight = self.pressure_derivative(result.depth_m[loaded]) * result.triangle_area_m2[loaded]
+        weight = self.pressure_derivative(result.depth_m[loaded], np.flatnonzero(loaded)) \
+            * result.triangle_area_m2[loaded]
         ev = along(direction)
         if not geometric:
             return (ev * weight) @ ev.T
         K = (ev * weight) @ along(target_gradient(self.target, transform_points(X, centres))).T
         return K + force_rotation_stiffness(A, centres, force)
 
-    def pressure_derivative(self, depth_m: np.ndarray) -> np.ndarray:
-        """dp/dd (Pa/m) at the given depths (zero where not in contact)."""
+    def pressure_derivative(self, depth_m: np.ndarray, triangles=None) -> np.ndarray:
+        """dp/dd (Pa/m) at the given depths of the casting ``triangles`` (zero where not in contact)."""
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
         loaded = np.asarray(depth_m) > 0
         if self.law == "linear":
-            return np.where(loaded, 1.0 / self.compliance_m_per_pa, 0.0)
+            return np.where(loaded, 1.0 / self.compliance(triangles), 0.0)
         if len(self.layers) == 1:
             layer = self.layers[0]
-            r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
-            return np.where(loaded, layer.modulus_pa / (layer.thickness_m * (1 - r)), 0.0)
-        h = 1e-9
-        return np.where(loaded, (self.pressure(d + h) - self.pressure(np.maximum(d - h, 0.0))) / (2 * h), 0.0)
+            h = self._thickness(layer, triangles)
+            r = np.minimum(d / h, 1 - 1e-9)
+            return np.where(loaded, layer.modulus_pa / (h * (1 - r)), 0.0)
+        step = 1e-9
+        return np.where(loaded, (self.pressure(d + step, triangles)
+                                 - self.pressure(np.maximum(d - step, 0.0), triangles)) / (2 * step), 0.0)
 
     def energy(self, depth_m: np.ndarray, triangles: np.ndarray | None = None) -> np.ndarray:
         """Stored energy per triangle (J): A times the integral of the pressure over depth.
@@ -293,11 +316,12 @@ class ElasticFoundationContact:
         d = np.maximum(np.asarray(depth_m, dtype=float), 0.0)
         areas = self.areas_m2 if triangles is None else self.areas_m2[triangles]
         if self.law == "linear":
-            return areas * d * d / (2 * self.compliance_m_per_pa)
+            return areas * d * d / (2 * self.compliance(triangles))
         if len(self.layers) == 1:
             layer = self.layers[0]
-            r = np.minimum(d / layer.thickness_m, 1 - 1e-9)
-            return areas * layer.modulus_pa * layer.thickness_m * ((1 - r) * np.log1p(-r) + r)
+            h = self._thickness(layer, triangles)
+            r = np.minimum(d / h, 1 - 1e-9)
+            return areas * layer.modulus_pa * h * ((1 - r) * np.log1p(-r) + r)
         steps = np.linspace(0.0, 1.0, 65)
-        values = np.stack([self.pressure(d * t) for t in steps])
+        values = np.stack([self.pressure(d * t, triangles) for t in steps])
         return areas * d * np.trapezoid(values, steps, axis=0)

@@ -169,10 +169,73 @@ def _find_mesh(mesh_file: str, folders: list[Path]) -> Path:
                      "not found")
 
 
+def _load_contact_mesh(mesh_file: str, folders: list[Path], derived_meshes: dict, field: str,
+                       assumptions: list[str]) -> trimesh.Trimesh:
+    """A contact mesh from the geometry folders, or, when the file is missing and
+    ``derived_meshes`` names it, derived as stated there (recorded in ``assumptions``)."""
+    try:
+        return load_mesh(_find_mesh(mesh_file, folders), units="m", field=field)
+    except InputError:
+        spec = derived_meshes.get(mesh_file) or derived_meshes.get(Path(mesh_file).name)
+        if spec is None:
+            raise
+    offset = float(spec["offset_m"])
+    if not (0 < offset < 0.02):
+        raise InputError(None, f"derived mesh {mesh_file}: offset_m", "a thickness in metres, 0 < t < 0.02", offset)
+    source = load_mesh(_find_mesh(spec["offset_of"], folders), units="m", field=f"{field} (source surface)")
+    mesh = offset_surface(source, offset)
+    assumptions.append(f"{mesh_file} not found: derived by offsetting {spec['offset_of']} by {offset * 1e3:.2f} mm "
+                       "along its outward vertex normals (a uniform cartilage layer of that thickness)")
+    return mesh
+
+
+def offset_surface(surface: trimesh.Trimesh, offset_m: float) -> trimesh.Trimesh:
+    """``surface`` moved by ``offset_m`` along its vertex normals (outward: the side its face
+    normals point to), e.g. an articular cartilage surface from a subchondral bone surface."""
+    return trimesh.Trimesh(surface.vertices + offset_m * surface.vertex_normals, surface.faces, process=False)
+
+
+def layer_thickness(meta, mesh: trimesh.Trimesh, folders: list[Path], assumptions: list[str],
+                    default_m: float | None = None):
+    """Thickness (m) of a contact mesh's layer: per triangle for ``use_variable_thickness`` with
+    its back (bone) mesh (the distance from each triangle centre to the back surface, clipped to
+    [min_thickness, max_thickness], as OpenSim-JAM's variable thickness but by closest distance
+    instead of a ray along the normal), else the file's uniform ``thickness`` (or ``default_m``)."""
+    uniform = float(default_m if default_m is not None else meta.thickness)
+    if not meta.use_variable_thickness:
+        return uniform
+    if not meta.mesh_back_file:
+        assumptions.append(f"{meta.name}: variable thickness without a back mesh: uniform {uniform * 1e3:.2f} mm")
+        return uniform
+    try:
+        back = load_mesh(_find_mesh(meta.mesh_back_file, folders), units="m", field=f"back mesh of {meta.name}")
+    except InputError:
+        assumptions.append(f"{meta.name}: back mesh {meta.mesh_back_file} not found: uniform thickness "
+                           f"{uniform * 1e3:.2f} mm")
+        return uniform
+    from ..geometry import SurfaceQuery, cache_path
+    path = cache_path("thickness", [mesh.vertices, mesh.faces, back.vertices, back.faces])
+    if path.is_file():
+        distance = np.load(path)["distance_m"]
+    else:
+        distance = SurfaceQuery(back).distance(np.asarray(mesh.triangles_center))
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(path, distance_m=distance)
+        except OSError:
+            pass
+    low = meta.min_thickness if meta.min_thickness is not None else 0.0
+    high = meta.max_thickness if meta.max_thickness is not None else np.inf
+    thickness = np.clip(distance, max(low, 1e-5), high)
+    assumptions.append(f"{meta.name}: variable thickness from {meta.mesh_back_file} (closest distance, "
+                       f"clipped to [{low * 1e3:g}, {high * 1e3:g}] mm): median {np.median(thickness) * 1e3:.2f} mm")
+    return thickness
+
+
 def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = "ef",
                    geometry_dir: str | os.PathLike | None = None, muscles: list[str] | None = None,
                    posture: dict[str, float] | None = None, contact_settings: dict | None = None,
-                   fe_settings: dict | None = None) -> KneeModel:
+                   fe_settings: dict | None = None, derived_meshes: dict | None = None) -> KneeModel:
     """Build a :class:`KneeModel` from an OpenSim-JAM model such as ``DM.osim`` or ``lenhart2015.osim``.
 
     Expects a 6-DOF tibiofemoral joint (``knee_<s>``: flexion + 5 coordinates) and a 6-DOF
@@ -181,7 +244,10 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     thickness from the file). ``contact``: ``"ef"`` (elastic foundation, the file's formulation)
     or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`), or ``"none"``.
     ``muscles``: the muscles acting on the knee (default: every muscle with a path point on the
-    tibia or patella or a body distal to them).
+    tibia or patella or a body distal to them). ``derived_meshes``: contact mesh file -> {"offset_of":
+    surface file, "offset_m": thickness} for a mesh the model names but the data lack (Lenhart's
+    femoral cartilage from the subchondral bone surface); every such assumption is listed in
+    ``knee.validation["assumptions"]``.
     """
     path = Path(path)
     osim = parse_osim(path, skip_unsupported=True)
@@ -217,17 +283,34 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     folders += [path.parent, path.parent / "geometry"]
     contacts = []
     settings = dict(contact_settings or {})
+    derived = dict(derived_meshes or {})
+    assumptions: list[str] = []
     for name, force in osim.contact_forces.items():
         if not force.applies_force or contact == "none":
             continue
         cast = osim.contact_meshes[force.casting_mesh]
         target = osim.contact_meshes[force.target_mesh]
-        cast_mesh = load_mesh(_find_mesh(cast.mesh_file, folders), units="m", field=f"contact mesh {cast.name}")
-        target_mesh = load_mesh(_find_mesh(target.mesh_file, folders), units="m", field=f"contact mesh {target.name}")
+        cast_mesh = _load_contact_mesh(cast.mesh_file, folders, derived, f"contact mesh {cast.name}", assumptions)
+        target_mesh = _load_contact_mesh(target.mesh_file, folders, derived, f"contact mesh {target.name}",
+                                         assumptions)
         if contact == "ef":
             two_layer = force.use_lumped_contact_model is False
-            layer = Layer(cast.elastic_modulus, cast.poissons_ratio, cast.thickness)
-            other = Layer(target.elastic_modulus, target.poissons_ratio, target.thickness) if two_layer else None
+            layer = Layer(cast.elastic_modulus, cast.poissons_ratio,
+                          layer_thickness(cast, cast_mesh, folders, assumptions))
+            other = None
+            if two_layer:
+                spec = derived.get(target.mesh_file) or derived.get(Path(target.mesh_file).name)
+                if spec is not None and target.mesh_file in " ".join(assumptions):
+                    target_h = float(spec["offset_m"])       # the derived layer's thickness
+                else:
+                    target_h = layer_thickness(target, target_mesh, folders, assumptions)
+                    if np.ndim(target_h):
+                        # the target's thickness where each casting triangle meets it is not
+                        # tracked: its median over the target surface
+                        assumptions.append(f"{target.name}: target layer at its median thickness "
+                                           f"{float(np.median(target_h)) * 1e3:.2f} mm")
+                        target_h = float(np.median(target_h))
+                other = Layer(target.elastic_modulus, target.poissons_ratio, target_h)
             law = "nonlinear" if (force.elastic_foundation_formulation or "linear") == "nonlinear" else "linear"
             pair_model = ElasticFoundationContact(cast_mesh, target_mesh, layer, other, law=law,
                                                   grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3))
@@ -257,7 +340,8 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
         gravity_bodies=sorted(distal), source=str(path)).finalize()
     from .validate import check_contact_geometry, check_ligament_attachments
     knee.validation = {"contact": check_contact_geometry(knee),
-                       "ligament_attachments": check_ligament_attachments(knee, folders)}
+                       "ligament_attachments": check_ligament_attachments(knee, folders),
+                       "assumptions": sorted(set(assumptions))}
     return knee
 
 

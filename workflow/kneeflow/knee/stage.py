@@ -87,7 +87,7 @@ def write_pressure_maps(knee: KneeModel, result: SimulationResult, frames, folde
 def _knee_section(config_section: dict | None) -> dict:
     section = dict(config_section or {})
     allowed = {"contact", "activation", "gravity", "step_deg", "equilibrium", "pressure_frames", "posture",
-               "grid_spacing_m", "fe"}
+               "grid_spacing_m", "fe", "derived_meshes"}
     unknown = sorted(set(section) - allowed)
     if unknown:
         raise InputError(None, f"knee config: {', '.join(unknown)}", f"only {', '.join(sorted(allowed))}")
@@ -111,7 +111,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
     knee = knee_from_osim(model_path, contact=contact, geometry_dir=geometry_dir,
                           posture=section.get("posture"),
                           contact_settings={"grid_spacing_m": section.get("grid_spacing_m", 0.5e-3)},
-                          fe_settings=section.get("fe"))
+                          fe_settings=section.get("fe"), derived_meshes=section.get("derived_meshes"))
     build_s = time.perf_counter() - t0
     eq = EquilibriumSettings(**section.get("equilibrium", {}))
     activation = float(section.get("activation", 0.02))
@@ -150,6 +150,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
         "seconds_per_frame": result.seconds,
         "model_build_s": build_s,
         "input_checks": knee.validation,
+        "assumptions": knee.validation.get("assumptions", []),
         "equilibrium_settings": {k: getattr(eq, k) for k in eq.__dataclass_fields__},
         "activation": activation,
         "pressure_frames": [int(f) for f in frames],

@@ -1,0 +1,48 @@
+"""The healthy Lenhart 2015 knee from lenhart2015.osim: cartilage contact with variable thickness
+and a femoral cartilage derived from the subchondral bone surface (the data lack the femoral
+cartilage mesh the model names), passive flexion by equilibrium, the assumptions in qc.json."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytestmark = pytest.mark.realdata
+
+DERIVED = {"lenhart2015-R-femur-cartilage.stl": {"offset_of": "lenhart2015-R-femur-subchondral-bone.stl",
+                                                 "offset_m": 0.002}}
+
+
+@pytest.fixture(scope="module")
+def lenhart_dir(dm_dir):
+    folder = dm_dir.parent / "lenhart2015"
+    if not (folder / "lenhart2015.osim").is_file():
+        pytest.skip(f"{folder} not found; data-driven test skipped")
+    return folder
+
+
+def test_missing_femoral_cartilage_is_a_clear_error_without_a_derivation(lenhart_dir):
+    from kneeflow.errors import InputError
+    from kneeflow.knee.model import knee_from_osim
+
+    with pytest.raises(InputError, match="lenhart2015-R-femur-cartilage.stl"):
+        knee_from_osim(lenhart_dir / "lenhart2015.osim", contact="ef")
+
+
+def test_passive_flexion_with_derived_femoral_cartilage(lenhart_dir, tmp_path):
+    from kneeflow.knee.stage import run_simulation
+
+    qc = run_simulation(lenhart_dir / "lenhart2015.osim", tmp_path, "passive-flexion",
+                        config_section={"step_deg": 15.0, "derived_meshes": DERIVED}, max_flexion_deg=45.0)
+    assert qc["frames"] == 4 and all(qc["converged"])
+    written = json.loads((tmp_path / "qc.json").read_text())
+    assumptions = " ".join(written["assumptions"])
+    assert "derived by offsetting lenhart2015-R-femur-subchondral-bone.stl by 2.00 mm" in assumptions
+    assert "tibia_cartilage: variable thickness" in assumptions
+    forces = pd.read_csv(tmp_path / "forces.csv")
+    tf = forces["tf_contact_total_N"].to_numpy()
+    assert np.all(tf > 50) and np.all(tf < 2000)            # passive knee, gravity and 2 % activation
+    assert np.all(forces["pf_contact_total_N"] > 0)
+    kin = pd.read_csv(tmp_path / "kinematics.csv")
+    assert {"knee_add_r", "knee_rot_r", "pf_flex_r", "tf_flexion_rad"} <= set(kin.columns)
