@@ -43,7 +43,7 @@ def run(contact: str, step_deg: float) -> dict:
         k = int(np.argmin(np.abs(np.asarray(angles) - deg)))
         state = result.states[k]
         at[f"{deg}deg"] = {name: {key: (float(v) if np.isscalar(v) else None)
-                                  for key, v in res.summary().items() if key in ("force_n", "area_m2", "peak_pressure_pa")}
+                                  for key, v in res.summary().items() if key in ("force_n", "area_m2", "peak_pressure_pa", "pressure_p95_pa")}
                            for name, res in state.contacts.items()}
     seconds = np.asarray(result.seconds)
     one_off = {pair.name: {key: float(v) for key, v in getattr(pair.model, "timings_s", {}).items()}

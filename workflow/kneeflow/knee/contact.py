@@ -86,8 +86,10 @@ class ContactResult:
         return np.cross(self.triangle_centre_m, self.triangle_force_n).sum(axis=0)
 
     def summary(self, mask: np.ndarray | None = None) -> dict:
-        """Force magnitude (N), vector (N), contact area (m^2), peak and mean pressure (Pa) and
-        centre of pressure (m, casting frame) over the triangles in ``mask`` (all by default).
+        """Force magnitude (N), vector (N), contact area (m^2), peak, area-weighted 95th percentile
+        and mean pressure (Pa) and centre of pressure (m, casting frame) over the triangles in
+        ``mask`` (all by default). The percentile is the robust peak: a single rim triangle can
+        carry the maximum (finite-element contact at the edge of the candidate surface).
         """
         m = slice(None) if mask is None else np.asarray(mask, bool)
         p = self.pressure_pa[m]
@@ -100,8 +102,19 @@ class ContactResult:
             else np.full(3, np.nan)
         return {"force_n": float(np.linalg.norm(f.sum(axis=0))), "force_vector_n": f.sum(axis=0),
                 "area_m2": float(a[loaded].sum()), "peak_pressure_pa": float(p.max(initial=0.0)),
+                "pressure_p95_pa": _weighted_quantile(p[loaded], a[loaded], 0.95),
                 "mean_pressure_pa": float((p[loaded] * a[loaded]).sum() / a[loaded].sum()) if loaded.any() else 0.0,
                 "centre_of_pressure_m": cop}
+
+
+def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The q-quantile of ``values`` with ``weights`` (0 for no values): the smallest value whose
+    cumulative weight reaches q of the total."""
+    if len(values) == 0:
+        return 0.0
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cumulative, q * cumulative[-1])])
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -4,7 +4,7 @@
 ``.osim`` coordinates under their own names (OpenSim units: rad, m) and the Grood & Suntay
 coordinates (``tf_*``/``pf_*``, SI units in the names). ``forces.csv``: every ligament bundle
 (``<bundle>_N``, summed strand tension), each contact pair's total, medial and lateral force,
-contact area and peak pressure, and every muscle's tension. Pressure maps: the casting mesh of
+contact area, peak and area-weighted 95th-percentile pressure, and every muscle's tension. Pressure maps: the casting mesh of
 each contact pair with a per-face ``pressure_pa`` property (PLY, metres, casting-body frame),
 at the chosen frames. Everything is written to a staging folder and moved into place only when
 the whole simulation succeeded.
@@ -54,6 +54,7 @@ def forces_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
                 if part == "total":
                     row[f"{pair.name}_area_m2"] = summary["area_m2"]
                     row[f"{pair.name}_peak_pressure_pa"] = summary["peak_pressure_pa"]
+                    row[f"{pair.name}_pressure_p95_pa"] = summary["pressure_p95_pa"]
         row.update({f"{m}_N": float(f) for m, f in zip(knee.muscles, state.muscle_force_n)})
         rows.append(row)
     return pd.DataFrame(rows)
