@@ -37,7 +37,7 @@ rule knee_passive_flexion:
                   caption="../workflow/report/knee_qc.rst"),
     params:
         out="results/{subject}/knee/passive_flexion",
-        max_flexion_deg=60.0,   # the assembled demo knee does not converge beyond ~70 deg yet (issue 4 note)
+        max_flexion_deg=90.0,
         section={"step_deg": 5.0, "contact": "ef"},
     log:
         "logs/{subject}/knee_passive_flexion.log",

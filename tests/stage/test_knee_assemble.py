@@ -97,6 +97,36 @@ def test_passive_flexion_0_30(knee):
 
 
 @needs_demo
+def test_strands_crossing_the_tibia_wrap_over_a_cylinder(assembled, knee):
+    """The superficial MCL's straight path crosses the medial tibial flare: its strands wrap over
+    a fitted cylinder on the tibia, are never shorter than straight, and at the CT pose the path
+    evaluator's wrapped length is the reference length the slack length was set from."""
+    from kneeflow.ms.osim import parse_osim
+    from kneeflow.ms.paths import ligament_lengths
+    out, summary = assembled
+    wrapped = summary["wrapped_strands"]
+    mcl = {n: w for n, w in wrapped.items() if n.startswith("MCLs")}
+    assert mcl and all(w["bone"] == "tibia" and w["wrap"] == "MCLs_over_tibia" for w in mcl.values())
+    assert all(w["wrapped_length_m"] >= w["straight_length_m"] - 1e-12 for w in wrapped.values())
+    assert max(w["wrapped_length_m"] - w["straight_length_m"] for w in mcl.values()) > 1e-3
+    model = parse_osim(out / "knee.osim")
+    assert model.wrap_objects["MCLs_over_tibia"].type == "WrapCylinder"
+    names = list(mcl)
+    lengths = ligament_lengths(model, None, names)
+    np.testing.assert_allclose(lengths, [mcl[n]["wrapped_length_m"] for n in names], atol=1e-9)
+    assert len(knee.fast_ligaments.wrap) >= len(mcl)          # the knee model wraps them too
+
+
+@needs_demo
+def test_passive_flexion_to_90_deg(knee):
+    from kneeflow.knee.simulate import passive_flexion
+    result = passive_flexion(knee, 90.0, step_deg=5.0)           # the workflow rule's setting
+    assert all(s.converged for s in result.states)
+    forces = [np.linalg.norm(s.contacts["knee_contact"].force_n) for s in result.states]
+    assert all(50 < f < 2000 for f in forces)                # passive: body weight order or less
+
+
+@needs_demo
 def test_input_errors(tmp_path):
     from kneeflow.knee.assemble import assemble_knee
     with pytest.raises(InputError, match="landmarks"):

@@ -23,7 +23,13 @@ Model
   subject's landmark frames, then moved to the nearest point of the subject's bone surface; or
   from a CSV table of world (CT) coordinates. Bundle stiffness and reference strain from the atlas
   (lenhart2015 / Smith et al. 2016); slack length l0 = l_ref / (1 + e_ref) at the default pose.
-  Strands are straight: the superficial MCL is not wrapped over the tibia (it may pass through bone).
+  A strand whose straight path cuts through a bone at the default (CT) pose (its segment crosses
+  the bone surface away from its own attachments: the superficial MCL over the medial tibial
+  flare) wraps over a ``WrapCylinder`` fitted per bundle and bone (``wrap_strands``): axis
+  perpendicular to the plane of the strand and the bone's outward normal there, surface
+  ``wrap_clearance_m`` above the bone's highest point under the bundle, radius ``wrap_radius_m``,
+  quadrant on the outward side only (OpenSim's single-wrap rule, so a strand lifting off the
+  bone goes straight again); l_ref is then the wrapped length.
 * Contact: ``knee_contact`` (``Smith2018ArticularContactForce``) between the tibial insert's
   articular (upward-facing) surface (casting, UHMWPE E = 46.3 MPa, nu = 0.46, thickness from the
   insert) and the femoral component (target). ``pf_contact``: the patellar button of the demo
@@ -38,7 +44,9 @@ Model
   the patella's superior pole; hamstrings and gastrocnemii from femoral points to the tibia. The
   origins are the generic model's femoral points relative to its knee centre, placed relative to
   the subject's knee centre in the femoral frame (the CT does not show the proximal femur); tendon
-  slack length such that fibres are at optimal length in the CT pose (an assumption).
+  slack length such that fibres are at optimal length in the CT pose, the quadriceps' at 75 deg of
+  flexion (``muscle_optimal_flexion_deg``; knee flexion as a rotation about the condyle axis), an
+  assumption.
 """
 
 from __future__ import annotations
@@ -76,8 +84,13 @@ DEFAULTS = {
     "patellar_contact": True,
     "patellar_button_thickness_m": 0.005,
     "keep_acl": None,                    # None: keep only without implant
+    "wrap_strands": True,                # wrap strands that cut through a bone over a fitted cylinder
+    "wrap_radius_m": 0.008,              # radius of those cylinders
+    "wrap_clearance_m": 0.0005,          # their surface above the highest bone point under the strand
     "muscles": ["vasmed", "vaslat", "vasint", "recfem", "semimem", "semiten", "bflh", "bfsh",
                 "gasmed", "gaslat"],
+    # knee flexion (deg) at which each muscle's fibres are at optimal length (the others: the CT pose)
+    "muscle_optimal_flexion_deg": {"vasmed": 45.0, "vaslat": 45.0, "vasint": 45.0, "recfem": 45.0},
 }
 
 MESHES = ("femur", "tibia", "patella", "fibula", "femoral_component", "tibial_insert", "tibial_tray")
@@ -437,8 +450,23 @@ def assemble_knee(meshes_dir, landmarks_json, out_osim, ligaments=None, side: st
                          "reference_strain": st["reference_strain"], "reference_length": l_ref,
                          "points": [(bodies[b], _apply(_inv(frames[b]), p)) for b, p in pts]})
 
+    # --- wrap surfaces for strands that cut through a bone
+    wrap_objects = {b: [] for b in frames}
+    wrapped = {}
+    if cfg["wrap_strands"]:
+        wrap_objects, wrapped = _wrap_cylinders(lig_spec, strands, frames, bodies, meshes,
+                                                cfg["wrap_radius_m"], cfg["wrap_clearance_m"])
+        warnings.extend(_wrap_cylinders.skipped)
+        for lig in lig_spec:
+            if lig["name"] in wrapped:
+                lig["wraps"] = [wrapped[lig["name"]]["wrap"]]
+                lig["reference_length"] = wrapped[lig["name"]]["length_m"]
+                lig["slack_length"] = float(slack_length_from_reference_strain(lig["reference_length"],
+                                                                               lig["reference_strain"]))
+
     # --- muscles
-    muscle_spec = _muscles(cfg["muscles"], meshes, frames, bodies, rel_tib, bone_query)
+    muscle_spec = _muscles(cfg["muscles"], meshes, frames, bodies, rel_tib, bone_query,
+                           cfg["muscle_optimal_flexion_deg"])
 
     # --- bodies and joints
     body_spec = []
@@ -450,7 +478,7 @@ def assemble_knee(meshes_dir, landmarks_json, out_osim, ligaments=None, side: st
         else:
             mass, com, inertia = _mass_properties(meshes[key], frames[key], cfg["density_kg_m3"], mass_override)
         body_spec.append({"name": bodies[key], "mass": mass, "mass_center": com, "inertia": inertia,
-                          "meshes": body_meshes[key]})
+                          "meshes": body_meshes[key], "wrap_objects": wrap_objects.get(key, [])})
     from .kinematics import grood_suntay_coordinates
     gs = grood_suntay_coordinates(np.eye(4), rel_tib).as_array()
     gs_p = grood_suntay_coordinates(np.eye(4), rel_pat).as_array()
@@ -496,7 +524,12 @@ def assemble_knee(meshes_dir, landmarks_json, out_osim, ligaments=None, side: st
         "default_coordinates": {c["name"]: float(c["default"]) for c in tf_coords + pf_coords},
         "max_attachment_move_m": float(max(snapped)) if snapped else 0.0,
         "mesh_repairs": loaded["repairs"], "warnings": warnings, "seconds": time.perf_counter() - t0,
-        "limitations": ["straight ligament paths (no wrapping; the superficial MCL may cross the tibia)",
+        "wrapped_strands": {n: {"bone": w["bone"], "wrap": w["wrap"], "straight_length_m": w["straight_m"],
+                                "wrapped_length_m": w["length_m"], "bone_above_line_m": w["bone_above_line_m"]}
+                            for n, w in wrapped.items()},
+        "limitations": [("strands crossing a bone wrap over fitted cylinders (see wrapped_strands)"
+                         if cfg["wrap_strands"] else "straight ligament paths (the superficial MCL may cross "
+                         "the tibia)"),
                         "muscle origins proximal to the CT field are generic-model points relative to the knee centre",
                         "virtual patellar button (radiolucent button not segmented)" if pf_info else
                         "no patellofemoral contact"],
@@ -540,6 +573,86 @@ def _strands(ligaments, frames, widths, keep_acl):
     return out, path
 
 
+def _crossings(mesh: trimesh.Trimesh, a: np.ndarray, b: np.ndarray, end_margin_m: float = 0.002) -> np.ndarray:
+    """Distances from a along a->b at which the segment crosses ``mesh`` (world), away from the
+    ends by ``end_margin_m`` (an attachment lies on the surface)."""
+    u = b - a
+    length = float(np.linalg.norm(u))
+    u = u / length
+    locations, _, _ = mesh.ray.intersects_location(a[None], u[None], multiple_hits=True)
+    t = (locations - a) @ u if len(locations) else np.zeros(0)
+    return np.sort(t[(t > end_margin_m) & (t < length - end_margin_m)])
+
+
+def _wrap_cylinders(lig_spec, strands, frames, bodies, meshes, radius_m, clearance_m):
+    """Per bundle and bone: a ``WrapCylinder`` for the strands whose straight path crosses that
+    bone (see the module docstring). Returns ({body key: [wrap object spec]}, {strand: info})."""
+    from ..ms.wrapping import MANDATORY_WRAP, WRAPPED, wrap_cylinder
+    from .ligaments import bundle_name
+    crossing = {}                                    # (bundle, bone) -> [(strand index, a, b, t_in, t_out)]
+    for i, lig in enumerate(lig_spec):
+        a = _apply(frames[strands[i]["origin_body"]], lig["points"][0][1])
+        b = _apply(frames[strands[i]["insertion_body"]], lig["points"][1][1])
+        for bone in ("femur", "tibia"):
+            t = _crossings(meshes[bone], a, b)
+            if len(t):
+                t_out = t[-1] if len(t) >= 2 else float(np.linalg.norm(b - a))
+                crossing.setdefault((bundle_name(lig["name"]), bone), []).append((i, a, b, float(t[0]), float(t_out)))
+    objects = {k: [] for k in frames}
+    info = {}
+    skipped = []
+    for (bundle, bone), members in sorted(crossing.items()):
+        mesh = meshes[bone]
+        u = _unit(np.mean([_unit(b - a) for _, a, b, _, _ in members], axis=0))
+        # the bone the bundle passes through: vertices over the inside parts of its strands
+        near = np.zeros(len(mesh.vertices), dtype=bool)
+        for _, a, b, t_in, t_out in members:
+            rel = mesh.vertices - a
+            along = rel @ _unit(b - a)
+            perp = rel - np.outer(along, _unit(b - a))
+            near |= (along > t_in - 0.002) & (along < t_out + 0.002) & (np.linalg.norm(perp, axis=1) < 0.01)
+        if not near.any():
+            continue
+        mid = np.mean([a + 0.5 * (t_in + t_out) * _unit(b - a) for _, a, b, t_in, t_out in members], axis=0)
+        normal = mesh.vertex_normals[near].mean(axis=0)             # outward normal there
+        normal = _unit(normal - (normal @ u) * u)
+        rel = mesh.vertices[near] - mid
+        axis = _unit(np.cross(u, normal))
+        heights = np.where(np.abs(rel @ axis) < 0.002, rel @ normal, -np.inf)  # in the bending plane
+        height = float(heights.max())                                # bone above the bundle's line
+        if height < 0.001:
+            continue                                                 # grazing: less than 1 mm
+        peak = mesh.vertices[near][int(np.argmax(heights))]
+        centre = mid + ((peak - mid) @ u) * u + (height + clearance_m - radius_m) * normal
+        R_world = np.column_stack([normal, np.cross(axis, normal), axis])   # local x outward, z axis
+        T_world = np.eye(4)
+        T_world[:3, :3], T_world[:3, 3] = R_world, centre
+        span = max(float(np.linalg.norm(b - a)) for _, a, b, _, _ in members)
+        name = f"{bundle}_over_{bone}"
+        lengths = {}
+        for i, a, b, _, _ in members:
+            la = (a - centre) @ R_world
+            lb = (b - centre) @ R_world
+            sol = wrap_cylinder(la[None], lb[None], radius_m, span, (np.array([0]), np.array([1])))
+            straight = float(np.linalg.norm(b - a))
+            length = straight
+            if sol.code[0] in (WRAPPED, MANDATORY_WRAP):
+                length = float(np.linalg.norm(la - sol.r1[0]) + sol.length[0] + np.linalg.norm(sol.r2[0] - lb))
+            lengths[i] = (straight, length)
+        if max(w / s for s, w in lengths.values()) > 1.15:
+            # a detour of more than 15 %: the crossing is at an attachment, not over the bone's
+            # flank (a cylinder would misplace the strand); left straight, reported
+            skipped.append(f"{bundle} crosses the {bone} near an attachment ({height * 1e3:.1f} mm): left straight")
+            continue
+        objects[bone].append({"name": name, "type": "WrapCylinder", "transform": _inv(frames[bone]) @ T_world,
+                              "radius": radius_m, "length": span, "quadrant": "+x"})
+        for i, (straight, length) in lengths.items():
+            info[lig_spec[i]["name"]] = {"bone": bone, "wrap": name, "straight_m": straight, "length_m": length,
+                                         "bone_above_line_m": height}
+    _wrap_cylinders.skipped = skipped
+    return objects, info
+
+
 def _virtual_button(patella_local, rel_pat, fc_local, fc_query, reach_m=0.015):
     """Posterior patellar surface (patella frame) translated posteriorly (femoral -X) until it touches
     the femoral component in the CT pose. None when no patellar surface faces the component."""
@@ -563,8 +676,27 @@ def _virtual_button(patella_local, rel_pat, fc_local, fc_query, reach_m=0.015):
     return {"mesh": surf, "shift_m": float(hi), "faces": int(faces.size)}
 
 
-def _muscles(names, meshes, frames, bodies, rel_tib, bone_query):
-    """Straight Millard muscles with generic-model parameters (see the module docstring)."""
+def _flexed_length(points, F, flexion_rad):
+    """Length of a straight femur -> distal path with the distal point turned by ``flexion_rad``
+    about the femoral flexion axis (Z of the femoral frame F through its origin): the knee's
+    flexion taken as a rotation about the condyle axis, the patella riding on it with the tibia."""
+    axis, centre = F[:3, 2], F[:3, 3]
+    c, s_ = np.cos(-flexion_rad), np.sin(-flexion_rad)           # R = Rz(-flexion), as knee_r
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + s_ * K + (1 - c) * K @ K
+    distal = centre + R @ (points[1][1] - centre)
+    return float(np.linalg.norm(distal - points[0][1]))
+
+
+def _muscles(names, meshes, frames, bodies, rel_tib, bone_query, optimal_flexion_deg=None):
+    """Straight Millard muscles with generic-model parameters (see the module docstring); the
+    tendon slack length puts the fibres at optimal length in the CT pose, or at the knee flexion
+    of ``optimal_flexion_deg[muscle]`` (the quadriceps: their fibres are shorter than optimal in
+    extension, Rajagopal et al. 2016, so an extended CT pose would stretch them far beyond
+    optimal, with large passive forces, in flexion)."""
+    from .kinematics import grood_suntay_coordinates
+    optimal_flexion_deg = optimal_flexion_deg or {}
+    ct_flexion = float(grood_suntay_coordinates(np.eye(4), rel_tib).as_array()[0])
     from ..ms.generic_model import load_generic_spec
     spec = load_generic_spec()
     knee_src = np.asarray(spec["joints"]["knee_r"]["parent_frame"]["location"], dtype=float)
@@ -606,6 +738,8 @@ def _muscles(names, meshes, frames, bodies, rel_tib, bone_query):
             points = [("femur", o_world), ("tibia", ins)]
         local_pts = [(bodies[b], _apply(_inv(frames[b]), p)) for b, p in points]
         length = float(np.linalg.norm(points[0][1] - points[1][1]))
+        if short in optimal_flexion_deg:
+            length = _flexed_length(points, F, np.deg2rad(float(optimal_flexion_deg[short])) - ct_flexion)
         alpha = np.deg2rad(float(mu["pennation_angle"]))
         lopt = float(mu["optimal_fiber_length"])
         tsl = max(length - lopt * np.cos(alpha), 0.2 * length)

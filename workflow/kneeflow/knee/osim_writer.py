@@ -45,26 +45,32 @@ def _frame(parent, name, socket_parent, T):
     _sub(el, "orientation", _fmt(euler_xyz(np.asarray(T)[:3, :3])))
 
 
-def _path(parent, points):
+def _path(parent, points, wraps=()):
     geo = _sub(parent, "GeometryPath", name="geometrypath")
     objs = _sub(_sub(geo, "PathPointSet"), "objects")
     for k, (body, loc) in enumerate(points):
         el = _sub(objs, "PathPoint", name=f"P{k + 1}")
         _sub(el, "socket_parent_frame", f"/bodyset/{body}")
         _sub(el, "location", _fmt(loc))
-    _sub(_sub(geo, "PathWrapSet"), "objects")
+    wrap_set = _sub(_sub(geo, "PathWrapSet"), "objects")
+    for k, wrap in enumerate(wraps):
+        el = _sub(wrap_set, "PathWrap", name=f"pathwrap{k + 1}")
+        _sub(el, "wrap_object", wrap)
+        _sub(el, "method", "hybrid")
+        _sub(el, "range", "-1 -1")
 
 
 def write_knee_osim(spec: dict, path) -> Path:
     """Write the knee described by ``spec`` to ``path`` (temporary name, then rename).
 
     ``spec`` keys: ``name``, ``credits``, ``publications``; ``bodies``: list of {name, mass,
-    mass_center, inertia (3x3), meshes: [file names]}; ``joints``: list of {name, type
+    mass_center, inertia (3x3), meshes: [file names], wrap_objects: [{name, type "WrapCylinder",
+    transform (4x4 in the body), radius, length, quadrant}]}; ``joints``: list of {name, type
     ("WeldJoint"|"CustomJoint"), parent, child (body names or "ground"), parent_offset,
     child_offset (4x4), coordinates: [{name, default, range, axis_kind ("rotation"|"translation")}]
     in the order rotation1-3, translation1-3, ``axes`` (six unit vectors) and ``slopes`` (six)};
     ``ligaments``: list of {name, stiffness, slack_length, transition_strain, damping, points:
-    [(body, xyz)]}; ``muscles``: list of {name, max_isometric_force, optimal_fiber_length,
+    [(body, xyz)], wraps: [wrap object names]}; ``muscles``: list of {name, max_isometric_force, optimal_fiber_length,
     tendon_slack_length, pennation_angle, max_contraction_velocity, points}; ``contact_meshes``:
     list of {name, body, mesh_file, elastic_modulus, poissons_ratio, thickness}; ``contact_forces``:
     list of {name, casting, target, max_proximity}.
@@ -91,6 +97,16 @@ def write_knee_osim(spec: dict, path) -> Path:
                 _sub(m, "socket_frame", "..")
                 _sub(m, "scale_factors", "1 1 1")
                 _sub(m, "mesh_file", mesh_file)
+        if b.get("wrap_objects"):
+            wset = _sub(_sub(el, "WrapObjectSet", name="wrapobjectset"), "objects")
+            for w in b["wrap_objects"]:
+                we = _sub(wset, w["type"], name=w["name"])
+                _sub(we, "xyz_body_rotation", _fmt(euler_xyz(np.asarray(w["transform"])[:3, :3])))
+                _sub(we, "translation", _fmt(np.asarray(w["transform"])[:3, 3]))
+                _sub(we, "active", "true")
+                _sub(we, "quadrant", w.get("quadrant", "all"))
+                _sub(we, "radius", _fmt(w["radius"]))
+                _sub(we, "length", _fmt(w["length"]))
         _sub(el, "mass", _fmt(b["mass"]))
         _sub(el, "mass_center", _fmt(b["mass_center"]))
         inertia = np.asarray(b["inertia"], dtype=float)
@@ -143,7 +159,7 @@ def write_knee_osim(spec: dict, path) -> Path:
     for lig in spec.get("ligaments", []):
         el = _sub(fset, "Blankevoort1991Ligament", name=lig["name"])
         _sub(el, "appliesForce", "true")
-        _path(el, lig["points"])
+        _path(el, lig["points"], lig.get("wraps", ()))
         _sub(el, "linear_stiffness", _fmt(lig["stiffness"]))
         _sub(el, "transition_strain", _fmt(lig.get("transition_strain", 0.06)))
         _sub(el, "damping_coefficient", _fmt(lig.get("damping", 0.003)))

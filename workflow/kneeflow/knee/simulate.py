@@ -52,12 +52,8 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
             if guess is None or not previous:
                 raise
             # extrapolation can overshoot at a contact or wrap change: continue from the last
-            # solution in four sub-steps of flexion
-            start_flexion = result.states[-1].flexion_rad
-            q = previous[-1]
-            for sub in np.linspace(start_flexion, flexion, 5)[1:]:
-                state = solve_equilibrium(knee, sub, q, loads, settings)
-                q = state.q
+            # solution in sub-steps of flexion, halved again where one fails
+            state = _approach(knee, result.states[-1], flexion, loads, settings, depth=0)
         elapsed = time.perf_counter() - start
         previous.append(state.q)
         result.states.append(state)
@@ -67,6 +63,24 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
                  n, ", ".join(f"{a}={b:g}" for a, b in label.items()), state.iterations, state.path_updates,
                  elapsed, float(np.max(np.abs(state.residual))))
     return result
+
+
+def _approach(knee: KneeModel, start: KneeState, flexion: float, loads: KneeLoads,
+              settings: EquilibriumSettings, depth: int) -> KneeState:
+    """Equilibrium at ``flexion`` reached from the solved ``start`` in four sub-steps, each split
+    in two again (up to three levels) when it fails; the last failure is raised."""
+    state = start
+    for sub in np.linspace(start.flexion_rad, flexion, 5)[1:]:
+        try:
+            state = solve_equilibrium(knee, sub, state.q, loads, settings, frozen_paths=state.frozen_paths)
+        except EquilibriumError:
+            if depth >= 3:
+                raise
+            middle = solve_equilibrium(knee, 0.5 * (state.flexion_rad + sub), state.q, loads, settings,
+                                       raise_on_failure=False, frozen_paths=state.frozen_paths)
+            base = middle if middle.converged else state
+            state = _approach(knee, base, sub, loads, settings, depth + 1)
+    return state
 
 
 def passive_flexion(knee: KneeModel, max_flexion_deg: float, step_deg: float = 2.0,
