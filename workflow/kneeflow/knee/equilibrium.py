@@ -92,6 +92,8 @@ class EquilibriumSettings:
     residual_energy_rise: float = 1e-4      # relative energy rise accepted for a step that lowers the residual
     refreeze_rad: float = np.deg2rad(1.0)   # refreeze the paths when the solve moves further than this
     refreeze_m: float = 1.0e-3              # ... or this from the freeze pose
+    slack_margin: float | None = 0.02        # strands below -2 % strain keep their frozen path at a refreeze
+    slack_carry_rad: float = np.deg2rad(5.0) # ... for at most this much flexion since their own freeze
     max_path_updates: int = 12              # refreezes for distance per solve (the convergence check always refreezes)
     retry_toggled_geometric: bool = True    # a stalled solve is retried once with geometric_stiffness toggled
     geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
@@ -164,7 +166,18 @@ class _Evaluator:
         rows, poses = self._batch(q, np.zeros((0, len(q))))
         needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates
         Q = knee.coordinate_matrix(self.flexion, rows) if needs_q else None
-        _, lig = knee.fast_ligaments.freeze(poses, Q)
+        keep, previous = None, None
+        if self.frozen_paths is not None and self.settings.slack_margin is not None:
+            # strands clearly slack on the current frozen paths keep them: they carry no force
+            # whatever their exact length, and wrapping is the cost of a freeze
+            # (for at most ``slack_carry_rad`` of flexion since their own freeze)
+            previous = self.frozen_paths[0]
+            strain = previous.lengths({b: T[:1] for b, T in poses.items()})[0] / knee.strands.slack_length_m - 1
+            age = np.abs(self.flexion - getattr(previous, "frozen_at_rad", np.full(previous.n, np.inf)))
+            keep = (strain < -self.settings.slack_margin) & (age <= self.settings.slack_carry_rad)
+        _, lig = knee.fast_ligaments.freeze(poses, Q, keep=keep, previous=previous)
+        lig.frozen_at_rad = np.where(keep, previous.frozen_at_rad, self.flexion) if keep is not None \
+            else np.full(lig.n, self.flexion)
         _, mus = knee.fast_muscles.freeze(poses, Q)
         self.frozen_paths = (lig, mus)
         self.freeze_q = q.copy()

@@ -136,7 +136,9 @@ class FrozenPaths:
             local[i, len(path):] = local[i, len(path) - 1]
             body_index[i, len(path):] = body_index[i, len(path) - 1]
             valid[i, :len(path) - 1] = ~np.asarray(surface[i], dtype=bool)
-        return cls(bodies, local, body_index, valid, np.asarray(constant_m, float))
+        out = cls(bodies, local, body_index, valid, np.asarray(constant_m, float))
+        out.items, out.surface = items, surface
+        return out
 
 
 class SingleWrapPaths:
@@ -169,15 +171,20 @@ class SingleWrapPaths:
             g["path"] = np.array(g["path"], dtype=int)
             g["segment"] = np.array(g["segment"], dtype=int)
 
-    def evaluate(self, poses: dict[str, np.ndarray], row: int = 0):
+    def evaluate(self, poses: dict[str, np.ndarray], row: int = 0, subset: np.ndarray | None = None):
         """Lengths (n,) at pose ``row`` of ``poses`` and, per path, the current path items
-        [(body, local point)], surface flags per segment and the surface length."""
+        [(body, local point)], surface flags per segment and the surface length. ``subset``: a
+        boolean mask of the paths to wrap (the others come back as None items, NaN length)."""
         one = {b: T[row:row + 1] for b, T in poses.items()}
         X = self.raw.points(one)[0]                                          # (n, k, 3) ground
         straight = self.raw.lengths(one)[0]
         best_change = np.zeros(self.n)
         chosen: list = [None] * self.n
-        for wtype, g in self.groups.items():
+        for wtype, full in self.groups.items():
+            g = full if subset is None else {k: v[subset[full["path"]]] for k, v in full.items()
+                                             if k in ("path", "segment")}
+            if not len(g["path"]):
+                continue
             recs = [self.records[i] for i in g["path"]]
             Tw = np.stack([poses[w.obj.body][row] @ w.obj.transform for w in recs])
             a = X[g["path"], g["segment"]]
@@ -211,10 +218,15 @@ class SingleWrapPaths:
                 elif code == WRAPPED and not np.isnan(change[e]) and (current is None or change[e] < best_change[i]):
                     chosen[i] = ("wrapped", e, s, wtype)
                     best_change[i] = change[e]
-            g["solution"] = sol
+            full["solution"] = sol
         lengths = straight + np.where([c is not None for c in chosen], best_change, 0.0)
         items, surface, constant = [], [], np.zeros(self.n)
         for i in range(self.n):
+            if subset is not None and not subset[i]:
+                items.append(None)
+                surface.append(None)
+                lengths[i] = np.nan
+                continue
             path = list(zip(self.point_bodies[i], self.local[i]))
             flags = [False] * (len(path) - 1)
             if chosen[i] is not None:
@@ -305,8 +317,13 @@ class KneePathLengths:
     def needs_full_coordinates(self) -> bool:
         return bool(self.other or self.wrap)
 
-    def freeze(self, poses: dict[str, np.ndarray], Q: np.ndarray | None, row: int = 0):
-        """Exact lengths (n,) at pose ``row`` and the :class:`FrozenPaths` of the current paths."""
+    def freeze(self, poses: dict[str, np.ndarray], Q: np.ndarray | None, row: int = 0,
+               keep: np.ndarray | None = None, previous: "FrozenPaths | None" = None):
+        """Exact lengths (n,) at pose ``row`` and the :class:`FrozenPaths` of the current paths.
+
+        ``keep`` (boolean over the paths) with ``previous``: single-wrap paths to carry over from
+        the previous freeze instead of wrapping them again (slack strands: their force is zero
+        either way); their lengths come back as the previous frozen lengths at this pose."""
         items: list = [None] * self.n
         surface: list = [None] * self.n
         constant = np.zeros(self.n)
@@ -317,10 +334,16 @@ class KneePathLengths:
         if self.poly:
             lengths[self.poly] = self.polylines.lengths({b: T[row:row + 1] for b, T in poses.items()})[0]
         if self.wrap:
-            L, its, flags, const = self.single_wrap.evaluate(poses, row)
+            carry = None
+            if keep is not None and previous is not None:
+                carry = np.asarray(keep, bool)[self.wrap]
+            L, its, flags, const = self.single_wrap.evaluate(poses, row, None if carry is None else ~carry)
             lengths[self.wrap] = L
             for k, i in enumerate(self.wrap):
-                items[i], surface[i], constant[i] = its[k], flags[k], const[k]
+                if carry is not None and carry[k]:
+                    items[i], surface[i], constant[i] = previous.items[i], previous.surface[i], previous.constant_m[i]
+                else:
+                    items[i], surface[i], constant[i] = its[k], flags[k], const[k]
         if self.other:
             L, current = self.pathset.current_paths(Q[row])
             lengths[self.other] = L
@@ -335,7 +358,11 @@ class KneePathLengths:
                 items[i], surface[i] = path, flags
                 straight = sum(np.linalg.norm(pts[j + 1] - pts[j]) for j in range(len(pts) - 1) if not flags[j])
                 constant[i] = L[k] - straight
-        return lengths, FrozenPaths.from_items(items, surface, constant)
+        frozen = FrozenPaths.from_items(items, surface, constant)
+        if np.isnan(lengths).any():
+            carried = np.isnan(lengths)
+            lengths[carried] = frozen.lengths({b: T[row:row + 1] for b, T in poses.items()})[0][carried]
+        return lengths, frozen
 
     def paths_of(self, index: list[int]) -> list[GeometryPath]:
         return [self.paths[i] for i in index]
