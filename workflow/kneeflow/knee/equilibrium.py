@@ -119,6 +119,7 @@ class KneeState:
     energy_j: float = 0.0
     elastic_energy_j: float = 0.0
     path_updates: int = 0             # exact path evaluations of the solve
+    path_defect: np.ndarray | None = None  # exact minus inherited-frozen residual at the first check
     frozen_paths: tuple | None = None # (ligaments, muscles FrozenPaths, (flexion, path hessians) or None)
 
 
@@ -148,6 +149,9 @@ class _Evaluator:
         self.freeze_q = None
         self.inherited = False           # frozen elsewhere (the previous frame)
         self.path_updates = 0
+        self.defect = None               # constant residual correction while the paths are inherited
+        self.defect_origin = None
+        self.observed_defect = None      # exact-minus-inherited-frozen residual seen at the first check
         self._hessians = None            # d2L/dq2 of the frozen paths (kept for ``hessian_reuse_rad``)
         self._hessian_flexion = None
 
@@ -164,7 +168,7 @@ class _Evaluator:
         """Evaluate the paths exactly at q and freeze them there."""
         knee = self.knee
         rows, poses = self._batch(q, np.zeros((0, len(q))))
-        needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates
+        needs_q = knee.fast_ligaments.freeze_needs_full_coordinates or knee.fast_muscles.freeze_needs_full_coordinates
         Q = knee.coordinate_matrix(self.flexion, rows) if needs_q else None
         keep, previous = None, None
         if self.frozen_paths is not None and self.settings.slack_margin is not None:
@@ -334,6 +338,9 @@ class _Evaluator:
         for name, value in self.loads.generalized_n.items():
             g[self.index[name]] -= float(value)
             energy -= float(value) * float(q[self.index[name]])
+        if self.defect is not None:        # predicted exact-minus-frozen residual of inherited paths
+            g += self.defect
+            energy += float(self.defect @ (q - self.defect_origin))
         state = KneeState(q=q.copy(), flexion_rad=self.flexion, residual=g.copy(), strand_length_m=L[0],
                           strand_force_n=F, muscle_length_m=Lm[0], muscle_force_n=Fm, contacts=contacts,
                           poses={b: np.array(T[0]) for b, T in poses.items()})
@@ -408,11 +415,15 @@ def _contact_virtual_work(X0: np.ndarray, A: np.ndarray, result):
 
 def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None = None,
                       loads: KneeLoads | None = None, settings: EquilibriumSettings | None = None,
-                      raise_on_failure: bool = True, frozen_paths: tuple | None = None) -> KneeState:
+                      raise_on_failure: bool = True, frozen_paths: tuple | None = None,
+                      path_defect: np.ndarray | None = None) -> KneeState:
     """Secondary coordinates in equilibrium at ``flexion_rad``, starting from ``q0`` (default pose).
 
     ``frozen_paths``: the frozen paths of a nearby solve (``KneeState.frozen_paths`` of the
-    previous frame) to start from instead of an exact path evaluation at ``q0``.
+    previous frame) to start from instead of an exact path evaluation at ``q0``; ``path_defect``
+    (``KneeState.path_defect`` of that solve): how the residual of such inherited paths differed
+    from the exact one there, used as a constant correction until the first refreeze (a defect
+    correction; the converged residual is always that of freshly frozen, exact paths).
     Raises :class:`EquilibriumError` with the residual when it does not converge (unless
     ``raise_on_failure`` is False: the last state is returned with ``converged=False``).
     """
@@ -423,6 +434,10 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
     if ev.frozen:
         if frozen_paths is not None:
             ev.frozen_paths, ev.freeze_q, ev.inherited = frozen_paths[:2], q.copy(), True
+            if path_defect is not None:
+                # the paths frozen at the last frame err at this flexion about as they did between
+                # the last two frames: a constant correction, so the first check usually passes
+                ev.defect, ev.defect_origin = np.asarray(path_defect, float).copy(), q.copy()
             if len(frozen_paths) > 2 and frozen_paths[2] is not None:
                 flexion, hessians = frozen_paths[2]
                 if abs(flexion - flexion_rad) <= settings.hessian_reuse_rad:
@@ -440,8 +455,12 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
 
     def refreeze():
         nonlocal g, K, state
+        inherited, before, offset = ev.inherited, g.copy(), ev.defect
         ev.freeze(q)
+        ev.defect = None                 # the paths are exact at q now
         g, K, state = ev.evaluate(q)
+        if inherited and ev.observed_defect is None:
+            ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
 
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
@@ -517,6 +536,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
     state.iterations = done
     state.converged = ev.converged(g) and ev.fresh(q)
     state.path_updates = ev.path_updates
+    state.path_defect = ev.observed_defect if ev.observed_defect is not None else path_defect
     state.frozen_paths = ev.frozen_paths + (((ev._hessian_flexion, ev._hessians),) if ev._hessians is not None
                                             else (None,)) if ev.frozen_paths is not None else None
     if not state.converged and settings.retry_toggled_geometric and not settings._retried:

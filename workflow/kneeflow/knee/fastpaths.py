@@ -315,7 +315,13 @@ class KneePathLengths:
 
     @property
     def needs_full_coordinates(self) -> bool:
+        """Whether :meth:`lengths` needs full model coordinates (wrapping through the PathSet)."""
         return bool(self.other or self.wrap)
+
+    @property
+    def freeze_needs_full_coordinates(self) -> bool:
+        """Whether :meth:`freeze` does (only for paths neither polylines nor single-wrap)."""
+        return bool(self.other)
 
     def freeze(self, poses: dict[str, np.ndarray], Q: np.ndarray | None, row: int = 0,
                keep: np.ndarray | None = None, previous: "FrozenPaths | None" = None):
@@ -328,9 +334,11 @@ class KneePathLengths:
         surface: list = [None] * self.n
         constant = np.zeros(self.n)
         lengths = np.empty(self.n)
-        for i, p in zip(self.poly, self.paths_of(self.poly)):
-            items[i] = [(pt.body, _local_point(pt)) for pt in p.points]
-            surface[i] = [False] * (len(p.points) - 1)
+        if not hasattr(self, "_poly_items"):     # the polylines' items never change
+            self._poly_items = {i: ([(pt.body, _local_point(pt)) for pt in p.points], [False] * (len(p.points) - 1))
+                                for i, p in zip(self.poly, self.paths_of(self.poly))}
+        for i, (its, flags) in self._poly_items.items():
+            items[i], surface[i] = its, flags
         if self.poly:
             lengths[self.poly] = self.polylines.lengths({b: T[row:row + 1] for b, T in poses.items()})[0]
         if self.wrap:

@@ -46,8 +46,11 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
             guess = q_start
         start = time.perf_counter()
         frozen = result.states[-1].frozen_paths if result.states else None
+        defects = [st.path_defect for st in result.states[-2:] if st.path_defect is not None]
+        # the inherited paths' residual defect, extrapolated linearly over the last two frames
+        defect = (2 * defects[1] - defects[0]) if len(defects) == 2 else (defects[0] if defects else None)
         try:
-            state = solve_equilibrium(knee, flexion, guess, loads, settings, frozen_paths=frozen)
+            state = solve_equilibrium(knee, flexion, guess, loads, settings, frozen_paths=frozen, path_defect=defect)
         except EquilibriumError:
             if guess is None or not previous:
                 raise
