@@ -51,3 +51,20 @@ def test_frozen_paths_match_lengths_and_virtual_work_moment_arms(dm_knee, flexio
         arms, _ = moment_arms(knee.osim, Q[:1], paths=pathset.paths, muscle_names=pathset.names,
                               coordinate_names=knee.secondary)
         np.testing.assert_allclose(derivative, -arms[0].T, atol=1e-8)
+
+
+def test_families_frozen_together_equal_frozen_apart(dm_knee):
+    """One wrap call for ligaments and muscles (the solver's) gives the paths of separate calls."""
+    from kneeflow.knee.fastpaths import freeze_together
+
+    knee = dm_knee
+    rng = np.random.default_rng(7)
+    q = knee.default_secondary() + rng.normal(0, 1, 11) * np.r_[0.02, 0.02, 1e-3, 1e-3, 1e-3, 0.05, 0.02, 0.02,
+                                                                   2e-3, 2e-3, 2e-3]
+    poses, Q = _batch(knee, np.deg2rad(50.0), q[None])
+    together = freeze_together([knee.fast_ligaments, knee.fast_muscles], poses, Q, [None, None], [None, None],
+                               knee.fast_wrapping)
+    for (lengths, frozen), fast in zip(together, (knee.fast_ligaments, knee.fast_muscles)):
+        apart_lengths, apart = fast.freeze(poses, Q)
+        np.testing.assert_array_equal(lengths, apart_lengths)
+        np.testing.assert_array_equal(frozen.lengths(poses), apart.lengths(poses))

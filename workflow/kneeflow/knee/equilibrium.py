@@ -92,6 +92,7 @@ class EquilibriumSettings:
     residual_energy_rise: float = 1e-4      # relative energy rise accepted for a step that lowers the residual
     refreeze_rad: float = np.deg2rad(1.0)   # refreeze the paths when the solve moves further than this
     refreeze_m: float = 1.0e-3              # ... or this from the freeze pose
+    frozen_tolerance_factor: float = 1.0     # solve the frozen problem to this fraction of the tolerances
     slack_margin: float | None = 0.02        # strands below -2 % strain keep their frozen path at a refreeze
     slack_carry_rad: float = np.deg2rad(5.0) # ... for at most this much flexion since their own freeze
     max_path_updates: int = 12              # refreezes for distance per solve (the convergence check always refreezes)
@@ -179,10 +180,11 @@ class _Evaluator:
             strain = previous.lengths({b: T[:1] for b, T in poses.items()})[0] / knee.strands.slack_length_m - 1
             age = np.abs(self.flexion - getattr(previous, "frozen_at_rad", np.full(previous.n, np.inf)))
             keep = (strain < -self.settings.slack_margin) & (age <= self.settings.slack_carry_rad)
-        _, lig = knee.fast_ligaments.freeze(poses, Q, keep=keep, previous=previous)
+        from .fastpaths import freeze_together
+        (_, lig), (_, mus) = freeze_together([knee.fast_ligaments, knee.fast_muscles], poses, Q, [keep, None],
+                                             [previous, None], knee.fast_wrapping)
         lig.frozen_at_rad = np.where(keep, previous.frozen_at_rad, self.flexion) if keep is not None \
             else np.full(lig.n, self.flexion)
-        _, mus = knee.fast_muscles.freeze(poses, Q)
         self.frozen_paths = (lig, mus)
         self.freeze_q = q.copy()
         self.inherited = False
@@ -357,9 +359,9 @@ class _Evaluator:
         s = np.where(self.rotational, 1.0 / self.settings.characteristic_length_m, 1.0)
         return float(np.linalg.norm(g * s))
 
-    def converged(self, g: np.ndarray) -> bool:
+    def converged(self, g: np.ndarray, factor: float = 1.0) -> bool:
         tol = np.where(self.rotational, self.settings.moment_tol_nm, self.settings.force_tol_n)
-        return bool(np.all(np.abs(g) <= tol))
+        return bool(np.all(np.abs(g) <= factor * tol))
 
 
 def _contact_energy(model, result) -> float:
@@ -464,9 +466,9 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
 
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
-        if ev.converged(g):
-            if ev.fresh(q):
-                break
+        if ev.fresh(q) and ev.converged(g):
+            break
+        if not ev.fresh(q) and ev.converged(g, settings.frozen_tolerance_factor):
             refreeze()               # the frozen problem is solved: check the true residual
             if ev.converged(g):
                 break

@@ -324,12 +324,13 @@ class KneePathLengths:
         return bool(self.other)
 
     def freeze(self, poses: dict[str, np.ndarray], Q: np.ndarray | None, row: int = 0,
-               keep: np.ndarray | None = None, previous: "FrozenPaths | None" = None):
+               keep: np.ndarray | None = None, previous: "FrozenPaths | None" = None, wrapped=None):
         """Exact lengths (n,) at pose ``row`` and the :class:`FrozenPaths` of the current paths.
 
         ``keep`` (boolean over the paths) with ``previous``: single-wrap paths to carry over from
         the previous freeze instead of wrapping them again (slack strands: their force is zero
-        either way); their lengths come back as the previous frozen lengths at this pose."""
+        either way); their lengths come back as the previous frozen lengths at this pose.
+        ``wrapped``: this object's single-wrap results already computed (:func:`freeze_together`)."""
         items: list = [None] * self.n
         surface: list = [None] * self.n
         constant = np.zeros(self.n)
@@ -345,7 +346,8 @@ class KneePathLengths:
             carry = None
             if keep is not None and previous is not None:
                 carry = np.asarray(keep, bool)[self.wrap]
-            L, its, flags, const = self.single_wrap.evaluate(poses, row, None if carry is None else ~carry)
+            L, its, flags, const = wrapped if wrapped is not None else \
+                self.single_wrap.evaluate(poses, row, None if carry is None else ~carry)
             lengths[self.wrap] = L
             for k, i in enumerate(self.wrap):
                 if carry is not None and carry[k]:
@@ -385,6 +387,26 @@ class KneePathLengths:
                 if any(c in secondary for c in driven if c):
                     return False
         return True
+
+
+def freeze_together(families: list["KneePathLengths"], poses: dict[str, np.ndarray], Q: np.ndarray | None,
+                    keeps: list, previous: list, combined: "SingleWrapPaths | None" = None) -> list:
+    """:meth:`KneePathLengths.freeze` of several path families (ligaments, muscles) with all their
+    single-wrap paths wrapped in one call of ``combined`` (a SingleWrapPaths over the families'
+    single-wrap paths in order): the wrap solvers iterate until their slowest segment converges,
+    so one call costs about what the slowest family's would. Returns [(lengths, FrozenPaths)]."""
+    if combined is None or combined.n == 0:
+        return [f.freeze(poses, Q, keep=k, previous=p) for f, k, p in zip(families, keeps, previous)]
+    subset = np.concatenate([~np.asarray(k, bool)[f.wrap] if (k is not None and p is not None)
+                             else np.ones(len(f.wrap), bool) for f, k, p in zip(families, keeps, previous)])
+    L, items, flags, const = combined.evaluate(poses, 0, None if subset.all() else subset)
+    out, start = [], 0
+    for f, k, p in zip(families, keeps, previous):
+        n = len(f.wrap)
+        part = (L[start:start + n], items[start:start + n], flags[start:start + n], const[start:start + n])
+        out.append(f.freeze(poses, Q, keep=k, previous=p, wrapped=part if n else None))
+        start += n
+    return out
 
 
 def secondary_values(osim: OsimModel, posture_q: np.ndarray, names: list[str], flexion: str,

@@ -90,6 +90,7 @@ class KneeModel:
     fast_poses: object = None              # KneePoses (set by finalize)
     fast_ligaments: object = None          # KneePathLengths
     fast_muscles: object = None
+    fast_wrapping: object = None           # SingleWrapPaths of both families' single-wrap paths
     validation: dict = field(default_factory=dict)
 
     def finalize(self) -> "KneeModel":
@@ -108,6 +109,10 @@ class KneeModel:
                                               list(self.strands.names))
         self.fast_muscles = KneePathLengths(self.osim, [self.osim.muscles[m].path for m in self.muscles],
                                             list(self.muscles))
+        from .fastpaths import SingleWrapPaths
+        families = (self.fast_ligaments, self.fast_muscles)
+        self.fast_wrapping = SingleWrapPaths(self.osim, [f.paths[i] for f in families for i in f.wrap],
+                                             [f.names[i] for f in families for i in f.wrap])
         return self
 
     @property
