@@ -50,3 +50,21 @@ def test_forces_are_physical(dm_passive):
     assert forces["pf_contact_total_N"].is_monotonic_increasing
     bundles = [c for c in forces.columns if c.endswith("_N") and not c.startswith(("knee_contact", "pf_contact"))]
     assert (forces[bundles] >= 0).all().all()
+
+
+def test_finite_element_passive_flexion_writes_stress(dm_dir, tmp_path):
+    """FE contact through the stage: converged frames, pressure maps and the insert's von Mises
+    stress as ParaView files and a table; TF force within 10 % of the elastic foundation's."""
+    from kneeflow.knee.stage import run_simulation
+
+    qc = run_simulation(dm_dir / "DM.osim", tmp_path, "passive-flexion", contact="fe",
+                        config_section={"step_deg": 15.0}, max_flexion_deg=15.0)
+    assert qc["frames"] == 2 and all(qc["converged"])
+    stress = pd.read_csv(tmp_path / "stress.csv")
+    assert set(stress["contact"]) == {"knee_contact", "pf_contact"}
+    insert = stress[stress["contact"] == "knee_contact"]
+    assert (insert["von_mises_max_pa"] > 0).all() and (insert["von_mises_max_pa"] < 100e6).all()
+    vtu = (tmp_path / "stress" / insert["file"].iloc[0]).read_text()
+    assert "<UnstructuredGrid>" in vtu and 'Name="von_mises_pa"' in vtu
+    forces = pd.read_csv(tmp_path / "forces.csv")
+    assert forces["knee_contact_total_N"].iloc[0] == pytest.approx(397.0, rel=0.1)   # EF: 397 N at 0 deg

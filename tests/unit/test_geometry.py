@@ -48,3 +48,23 @@ def test_gradient_is_the_derivative_of_the_trilinear_field():
         # cell faces make the derivative one-sided at a few points: compare the bulk
         close = np.abs(numeric - gradient[:, axis]) < 1e-6
         assert close.mean() > 0.97
+
+
+def test_vtu_tetrahedra_round_trip(tmp_path):
+    """The .vtu writer: a parseable VTK XML file with the points, cells and arrays given."""
+    import xml.etree.ElementTree as ET
+
+    from kneeflow.meshio import save_vtu_tetrahedra
+
+    points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
+    tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
+    path = save_vtu_tetrahedra(tmp_path / "t.vtu", points, tets, cell_data={"von_mises_pa": [1.5, 2.5]},
+                               point_data={"displacement_m": np.eye(5, 3)})
+    piece = ET.parse(path).getroot().find("UnstructuredGrid/Piece")
+    assert piece.get("NumberOfPoints") == "5" and piece.get("NumberOfCells") == "2"
+    arrays = {a.get("Name"): np.array(a.text.split(), float) for a in piece.iter("DataArray")}
+    np.testing.assert_array_equal(arrays["Points"].reshape(-1, 3), points)
+    np.testing.assert_array_equal(arrays["connectivity"].reshape(-1, 4), tets)
+    np.testing.assert_array_equal(arrays["types"], [10, 10])
+    np.testing.assert_array_equal(arrays["von_mises_pa"], [1.5, 2.5])
+    assert arrays["displacement_m"].shape == (15,)

@@ -149,3 +149,39 @@ def save_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike) -> Path:
     mesh.export(str(tmp), file_type=path.suffix.lstrip(".").lower())
     os.replace(tmp, path)
     return path
+
+
+def save_vtu_tetrahedra(path: str | os.PathLike, points_m: np.ndarray, tets: np.ndarray,
+                        cell_data: dict | None = None, point_data: dict | None = None) -> Path:
+    """A linear tetrahedral mesh as a VTK XML UnstructuredGrid (``.vtu``, ASCII; opens in ParaView),
+    with per-cell and per-point arrays (scalars (n,) or vectors (n, 3)). Written to a temporary
+    name and renamed."""
+    path = Path(path)
+    points_m, tets = np.asarray(points_m, float), np.asarray(tets, np.int64)
+
+    def array(name, values):
+        values = np.asarray(values, float)
+        components = 1 if values.ndim == 1 else values.shape[1]
+        body = " ".join(f"{v:.9g}" for v in values.reshape(-1))
+        return (f'<DataArray type="Float64" Name="{name}" NumberOfComponents="{components}" format="ascii">'
+                f"{body}</DataArray>")
+
+    parts = ['<?xml version="1.0"?>', '<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian">',
+             "<UnstructuredGrid>", f'<Piece NumberOfPoints="{len(points_m)}" NumberOfCells="{len(tets)}">',
+             "<Points>", array("Points", points_m), "</Points>", "<Cells>",
+             '<DataArray type="Int64" Name="connectivity" format="ascii">'
+             + " ".join(map(str, tets.reshape(-1))) + "</DataArray>",
+             '<DataArray type="Int64" Name="offsets" format="ascii">'
+             + " ".join(map(str, 4 * np.arange(1, len(tets) + 1))) + "</DataArray>",
+             '<DataArray type="UInt8" Name="types" format="ascii">' + " ".join(["10"] * len(tets)) + "</DataArray>",
+             "</Cells>"]
+    if point_data:
+        parts += ["<PointData>"] + [array(k, v) for k, v in point_data.items()] + ["</PointData>"]
+    if cell_data:
+        parts += ["<CellData>"] + [array(k, v) for k, v in cell_data.items()] + ["</CellData>"]
+    parts += ["</Piece>", "</UnstructuredGrid>", "</VTKFile>"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("\n".join(parts) + "\n")
+    os.replace(tmp, path)
+    return path

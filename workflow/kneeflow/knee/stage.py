@@ -6,8 +6,9 @@ coordinates (``tf_*``/``pf_*``, SI units in the names). ``forces.csv``: every li
 (``<bundle>_N``, summed strand tension), each contact pair's total, medial and lateral force,
 contact area, peak and area-weighted 95th-percentile pressure, and every muscle's tension. Pressure maps: the casting mesh of
 each contact pair with a per-face ``pressure_pa`` property (PLY, metres, casting-body frame),
-at the chosen frames. Everything is written to a staging folder and moved into place only when
-the whole simulation succeeded.
+at the chosen frames. With finite-element contact also ``stress.csv`` and ``stress/<frame>.vtu``
+(von Mises stress of the insert or button, ParaView). Everything is written to a staging folder
+and moved into place only when the whole simulation succeeded.
 """
 
 from __future__ import annotations
@@ -85,10 +86,42 @@ def write_pressure_maps(knee: KneeModel, result: SimulationResult, frames, folde
     return written
 
 
+def write_stress(knee: KneeModel, result: SimulationResult, frames, folder: Path) -> pd.DataFrame:
+    """Finite-element contacts: the von Mises stress of the deformable part (insert, button) at
+    the chosen frames, one ``.vtu`` per pair and frame (tetrahedra in the casting body's frame, m;
+    cell ``von_mises_pa``, point ``displacement_m``) and a table row per pair and frame (peak,
+    99th percentile by volume and mean von Mises, Pa)."""
+    rows = []
+    for k in frames:
+        state = result.states[k]
+        for pair in knee.contacts:
+            model = pair.model
+            if not hasattr(model, "von_mises"):
+                continue
+            res = state.contacts[pair.name]
+            stress = model.von_mises(res)
+            displacement = model.vertex_displacement(res)
+            from ..meshio import save_vtu_tetrahedra
+            name = f"frame{k:04d}_{pair.name}.vtu"
+            save_vtu_tetrahedra(folder / name, model.points_m, model.elements,
+                                cell_data={"von_mises_pa": stress}, point_data={"displacement_m": displacement})
+            volume = np.abs(np.einsum("ij,ij->i", np.cross(
+                model.points_m[model.elements[:, 1]] - model.points_m[model.elements[:, 0]],
+                model.points_m[model.elements[:, 2]] - model.points_m[model.elements[:, 0]]),
+                model.points_m[model.elements[:, 3]] - model.points_m[model.elements[:, 0]])) / 6
+            order = np.argsort(stress)
+            cumulative = np.cumsum(volume[order])
+            p99 = float(stress[order][np.searchsorted(cumulative, 0.99 * cumulative[-1])])
+            rows.append({**result.labels[k], "frame": int(k), "contact": pair.name, "file": name,
+                         "von_mises_max_pa": float(stress.max()), "von_mises_p99_pa": p99,
+                         "von_mises_mean_pa": float((stress * volume).sum() / volume.sum())})
+    return pd.DataFrame(rows)
+
+
 def _knee_section(config_section: dict | None) -> dict:
     section = dict(config_section or {})
     allowed = {"contact", "activation", "gravity", "step_deg", "equilibrium", "pressure_frames", "posture",
-               "grid_spacing_m", "fe", "derived_meshes"}
+               "grid_spacing_m", "fe", "derived_meshes", "stress_frames"}
     unknown = sorted(set(section) - allowed)
     if unknown:
         raise InputError(None, f"knee config: {', '.join(unknown)}", f"only {', '.join(sorted(allowed))}")
@@ -161,5 +194,10 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
         kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
         qc["pressure_maps"] = write_pressure_maps(knee, result, frames, tmp / "pressure")
+        if any(hasattr(pair.model, "von_mises") for pair in knee.contacts):
+            stress_frames = section.get("stress_frames", frames)
+            stress = write_stress(knee, result, [int(f) for f in stress_frames], tmp / "stress")
+            stress.to_csv(tmp / "stress.csv", index=False, float_format="%.6g")
+            qc["stress_frames"] = [int(f) for f in stress_frames]
         write_json(tmp / "qc.json", qc)
     return qc
