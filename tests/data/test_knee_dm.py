@@ -68,3 +68,17 @@ def test_finite_element_passive_flexion_writes_stress(dm_dir, tmp_path):
     assert "<UnstructuredGrid>" in vtu and 'Name="von_mises_pa"' in vtu
     forces = pd.read_csv(tmp_path / "forces.csv")
     assert forces["knee_contact_total_N"].iloc[0] == pytest.approx(397.0, rel=0.1)   # EF: 397 N at 0 deg
+
+
+def test_anterior_drawer_moves_the_tibia_forward_monotonically(dm_dir):
+    """Laxity: an anterior drawer at 30 deg translates the tibia anteriorly (knee_tx_r) the more
+    the larger the force, a few millimetres at 100 N (TKR with PCL and collaterals)."""
+    from kneeflow.knee.model import knee_from_osim
+    from kneeflow.knee.simulate import laxity_test
+
+    knee = knee_from_osim(dm_dir / "DM.osim", contact="ef")
+    result = laxity_test(knee, "anterior_drawer", 30.0, [-100.0, 0.0, 100.0])
+    assert all(s.converged for s in result.states)
+    tx = np.array([s.q[knee.secondary.index("knee_tx_r")] for s in result.states])
+    assert tx[0] < tx[1] < tx[2]
+    assert 0.5e-3 < tx[2] - tx[1] < 10e-3 and 0.5e-3 < tx[1] - tx[0] < 10e-3

@@ -3,7 +3,8 @@
 ``kinematics.csv``: one row per frame; the simulation's labels (e.g. ``flexion_deg``), the knee's
 ``.osim`` coordinates under their own names (OpenSim units: rad, m) and the Grood & Suntay
 coordinates (``tf_*``/``pf_*``, SI units in the names). ``forces.csv``: every ligament bundle
-(``<bundle>_N``, summed strand tension), each contact pair's total, medial and lateral force,
+(``<bundle>_N``, summed strand tension), each contact pair's total, medial and lateral force and
+centre of pressure (``_cop_x_m`` ..., casting-body frame; empty without contact),
 contact area, peak and area-weighted 95th-percentile pressure, and every muscle's tension. Pressure maps: the casting mesh of
 each contact pair with a per-face ``pressure_pa`` property (PLY, metres, casting-body frame),
 at the chosen frames. With finite-element contact also ``stress.csv`` and ``stress/<frame>.vtu``
@@ -52,6 +53,8 @@ def forces_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
             for part, mask in pair.compartments().items():
                 summary = res.summary(mask)
                 row[f"{pair.name}_{part}_N"] = summary["force_n"]
+                for axis, value in zip("xyz", summary["centre_of_pressure_m"]):
+                    row[f"{pair.name}_{part}_cop_{axis}_m"] = float(value)
                 if part == "total":
                     row[f"{pair.name}_area_m2"] = summary["area_m2"]
                     row[f"{pair.name}_peak_pressure_pa"] = summary["peak_pressure_pa"]
