@@ -1,0 +1,86 @@
+"""Measured kinematics readers: CSV of Grood & Suntay columns and OpenSim body-transform tables."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kneeflow.calibrate.measured import read_body_transforms, read_kinematics_csv, read_measured_kinematics
+from kneeflow.errors import InputError
+from kneeflow.knee.kinematics import grood_suntay_pose
+from kneeflow.ms.motion_io import write_storage
+
+
+def test_csv_in_degrees_and_millimetres_is_converted(tmp_path):
+    path = tmp_path / "trial.csv"
+    pd.DataFrame({"time_s": [0.0, 0.1, 0.2], "tf_flexion_deg": [10.0, 20.0, 30.0],
+                  "tf_anterior_translation_mm": [1.0, 2.0, 3.0], "tf_internal_rotation_rad": [0.0, 0.01, 0.02]}
+                 ).to_csv(path, index=False)
+    m = read_kinematics_csv(path)
+    np.testing.assert_allclose(m.flexion_rad, np.deg2rad([10, 20, 30]))
+    np.testing.assert_allclose(m.tibiofemoral["anterior_translation_m"], [1e-3, 2e-3, 3e-3])
+    assert set(m.table().columns) == {"time_s", "tf_flexion_rad", "tf_anterior_translation_m",
+                                      "tf_internal_rotation_rad"}
+
+
+@pytest.mark.parametrize("columns, message", [
+    ({"tf_anterior_translation_m": [0.001, 0.002]}, "tf_flexion_rad"),
+    ({"tf_flexion_rad": [0.1, 0.2]}, "at least one measured secondary"),
+    ({"tf_flexion_rad": [0.1, 0.2], "tf_anterior_translation_m": [3.0, 4.0]}, "wrong units"),
+    ({"tf_flexion_rad": [0.1, np.nan], "tf_anterior_translation_m": [0.001, 0.002]}, "non-finite"),
+    ({"tf_flexion_rad": [0.1, 0.2], "tf_anterior_m": [0.001, 0.002]}, "unknown name"),
+])
+def test_csv_bad_input(tmp_path, columns, message):
+    path = tmp_path / "bad.csv"
+    pd.DataFrame(columns).to_csv(path, index=False)
+    with pytest.raises(InputError, match=message):
+        read_kinematics_csv(path)
+
+
+class _Knee:
+    """The attributes of a KneeModel the body-transform reader uses."""
+    femur, tibia, patella, side = "femur_r", "tibia_r", "patella_r", "right"
+    femur_frame = np.eye(4)
+    tibia_frame = np.eye(4)
+    patella_frame = np.eye(4)
+
+
+def _write_poses(path, femur, tibia, bodies=("femur_r", "tibia_r")):
+    columns, values = [], []
+    for body, T in zip(bodies, (femur, tibia)):
+        columns += [f"{body}_T{i}{j}" for i in range(1, 5) for j in range(1, 5)]
+        values.append(T.reshape(len(T), 16))
+    write_storage(path, np.arange(len(femur), dtype=float), columns, np.hstack(values))
+
+
+def test_body_transforms_round_trip(tmp_path):
+    """Poses built from known GS coordinates in an arbitrary scanner frame read back to them."""
+    rng = np.random.default_rng(0)
+    gs = np.column_stack([np.linspace(0.1, 1.2, 5), rng.normal(0, 0.03, 5), rng.normal(0, 0.05, 5),
+                          rng.normal(0, 2e-3, 5), rng.normal(0, 3e-3, 5), -0.02 + rng.normal(0, 1e-3, 5)])
+    scanner = grood_suntay_pose([0.3, 0.2, -0.4, 0.1, 0.05, 0.7])           # femur in the scanner
+    femur = np.repeat(scanner[None], 5, axis=0)
+    tibia = np.stack([scanner @ grood_suntay_pose(row) for row in gs])
+    path = tmp_path / "poses.sto"
+    _write_poses(path, femur, tibia)
+    m = read_measured_kinematics(path, _Knee())
+    got = np.column_stack([m.tibiofemoral[c] for c in ("flexion_rad", "adduction_rad", "internal_rotation_rad",
+                                                        "lateral_translation_m", "anterior_translation_m",
+                                                        "superior_translation_m")])
+    np.testing.assert_allclose(got, gs, atol=1e-12)
+    assert not m.patellofemoral
+
+
+def test_body_transforms_bad_input(tmp_path):
+    femur = np.repeat(np.eye(4)[None], 2, axis=0)
+    tibia = femur.copy()
+    tibia[1, 0, 0] = 1.5                                      # not a rotation
+    path = tmp_path / "skewed.sto"
+    _write_poses(path, femur, tibia)
+    with pytest.raises(InputError, match="rigid transforms"):
+        read_body_transforms(path, _Knee())
+    path = tmp_path / "other_bodies.sto"
+    _write_poses(path, femur, femur, bodies=("femur_r", "shank_r"))
+    with pytest.raises(InputError, match="tibia_r_T11"):
+        read_body_transforms(path, _Knee())
+    with pytest.raises(InputError, match="a knee model"):
+        read_measured_kinematics(path, None)
