@@ -84,3 +84,20 @@ def test_body_transforms_bad_input(tmp_path):
         read_body_transforms(path, _Knee())
     with pytest.raises(InputError, match="a knee model"):
         read_measured_kinematics(path, None)
+
+
+def test_muscle_forces_table(tmp_path):
+    from kneeflow.calibrate.trial import read_muscle_forces
+
+    path = tmp_path / "muscle_forces.csv"
+    pd.DataFrame({"time_s": [0.0, 1.0], "vasmed_r_N": [100.0, 300.0], "bflh_r_N": [10.0, 10.0]}).to_csv(path, index=False)
+    loads = read_muscle_forces(path, activation=0.01)
+    frame = loads.at(0.25, ["vasmed_r", "recfem_r"])
+    assert frame.muscle_tension_n == {"vasmed_r": pytest.approx(150.0)}
+    assert frame.muscle_activation == {"recfem_r": 0.01}          # a knee muscle without a tension
+    pd.DataFrame({"time_s": [0.0, 1.0], "vasmed_r_N": [100.0, -3.0]}).to_csv(path, index=False)
+    with pytest.raises(InputError, match="vasmed_r_N: expected finite, non-negative"):
+        read_muscle_forces(path)
+    pd.DataFrame({"t": [0.0, 1.0], "vasmed_r_N": [1.0, 2.0]}).to_csv(path, index=False)
+    with pytest.raises(InputError, match="column time_s"):
+        read_muscle_forces(path)

@@ -1,8 +1,8 @@
 """Knee simulations on a :class:`~kneeflow.knee.model.KneeModel`: passive flexion and laxity tests.
 
 Each simulation is a sequence of quasi-static equilibria (:func:`~kneeflow.knee.equilibrium.solve_equilibrium`)
-at prescribed flexion angles, warm-started from the previous frames (quadratic extrapolation of
-the last three), and returns a :class:`SimulationResult` with one row per frame.
+at prescribed flexion angles, warm-started from the previous frames (Lagrange extrapolation in
+flexion through the last three), and returns a :class:`SimulationResult` with one row per frame.
 """
 
 from __future__ import annotations
@@ -36,14 +36,8 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
     previous: list[np.ndarray] = []
     n = len(flexions_rad)
     for k, (flexion, loads, label) in enumerate(zip(flexions_rad, loads_per_frame, labels)):
-        if len(previous) >= 3:            # quadratic extrapolation (equal flexion steps)
-            guess = 3 * previous[-1] - 3 * previous[-2] + previous[-3]
-        elif len(previous) >= 2:
-            guess = 2 * previous[-1] - previous[-2]
-        elif previous:
-            guess = previous[-1]
-        else:
-            guess = q_start
+        guess = _extrapolate([st.flexion_rad for st in result.states[-3:]], previous[-3:], flexion) \
+            if previous else q_start
         start = time.perf_counter()
         frozen = result.states[-1].frozen_paths if result.states else None
         defects = [st.path_defect for st in result.states[-2:] if st.path_defect is not None]
@@ -66,6 +60,27 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
                  n, ", ".join(f"{a}={b:g}" for a, b in label.items()), state.iterations, state.path_updates,
                  elapsed, float(np.max(np.abs(state.residual))))
     return result
+
+
+def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: float) -> np.ndarray:
+    """The secondary coordinates at ``flexion`` from the last solutions: Lagrange polynomial in
+    flexion through the last (up to three) frames of distinct flexion (quadratic, linear, or the
+    last solution), so that uneven steps and reversals of a measured trial extrapolate sensibly."""
+    points: list[tuple[float, np.ndarray]] = []
+    for f, q in zip(reversed(flexions), reversed(solutions)):
+        if all(abs(f - g) > 1e-4 for g, _ in points):
+            points.append((f, q))
+    points = points[:3]
+    if len(points) == 1 or all(abs(flexion - f) < 1e-9 for f, _ in points[:1]):
+        return points[0][1].copy()
+    guess = np.zeros_like(points[0][1])
+    for i, (fi, qi) in enumerate(points):
+        weight = 1.0
+        for j, (fj, _) in enumerate(points):
+            if j != i:
+                weight *= (flexion - fj) / (fi - fj)
+        guess += weight * qi
+    return guess
 
 
 def _approach(knee: KneeModel, start: KneeState, flexion: float, loads: KneeLoads,
