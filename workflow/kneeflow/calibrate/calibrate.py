@@ -1,0 +1,169 @@
+"""Knee-extension calibration: design of experiments, Bayesian refinement, sensitivity, and the
+cruciate-deficient calibration space (stage 3; DESIGN.md "Calibration").
+
+:func:`calibrate` takes a knee (rebuilt in each worker process from a :class:`KneeSpec`), a
+measured trial, its loads and the parameter space, and returns a :class:`CalibrationResult`:
+
+1. a maximin Latin hypercube of ``design_points`` points, each a simulation of the trial
+   (:func:`~kneeflow.calibrate.trial.simulate_trial`) scored by the weighted RMS of the chosen DOFs;
+2. ``refinement_calls`` Gaussian-process / expected-improvement evaluations seeded with the design;
+3. sensitivity: the best point re-run at +-1 sd of each parameter (clipped to its bounds), the
+   change of each DOF's RMS and of the peak contact and bundle forces;
+4. the calibration space: the best point with the ACL bundles and with the PCL bundles removed
+   (stiffness 0), bounding the anterior-posterior translation the data must fall inside.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ..knee.equilibrium import EquilibriumSettings
+from .design import Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine
+from .measured import MeasuredKinematics
+from .parameters import Parameter, apply_parameters
+from .trial import TrialLoads, kinematic_error, model_kinematics, simulate_trial
+
+log = logging.getLogger("kneeflow.calibrate")
+
+
+@dataclass(frozen=True)
+class KneeSpec:
+    """How to build the knee (picklable, so that worker processes rebuild it once each)."""
+
+    path: str
+    contact: str = "ef"
+    geometry_dir: str | None = None
+    derived_meshes: tuple = ()            # ((mesh file, offset_of, offset_m), ...)
+    fe_settings: tuple = ()               # ((key, value), ...)
+
+    def build(self):
+        from ..knee.model import knee_from_osim
+        derived = {m: {"offset_of": src, "offset_m": t} for m, src, t in self.derived_meshes}
+        return knee_from_osim(self.path, contact=self.contact, geometry_dir=self.geometry_dir,
+                              derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None)
+
+
+_KNEES: dict = {}
+
+
+def _knee(spec: KneeSpec):
+    if spec not in _KNEES:
+        _KNEES[spec] = spec.build()
+    return _KNEES[spec]
+
+
+@dataclass
+class CalibrationSettings:
+    design_points: int = 64
+    refinement_calls: int = 30
+    batch: int = 2
+    seed: int = 0
+    workers: int = 1
+    dofs: tuple = ("ap", "ie")
+    weights: dict = field(default_factory=dict)      # DOF -> weight per mm or deg (default 1)
+    frames: tuple | None = None                      # measured frames used (default all)
+    max_failed_fraction: float = 0.25
+    acl_bundles: tuple = ("ACLam", "ACLpl")
+    pcl_bundles: tuple = ("PCLal", "PCLpm")
+
+
+def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
+             settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None,
+             details: bool = False) -> dict:
+    """Objective and RMS per DOF of the trial simulated with ``values`` (module level: picklable)."""
+    knee = apply_parameters(_knee(spec), values)
+    result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
+    error = kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None)
+    if details:
+        error["_result"] = result
+        error["_knee"] = knee
+    return error
+
+
+@dataclass
+class CalibrationResult:
+    parameters: list[Parameter]
+    evaluations: list[Evaluation]
+    best: Evaluation
+    initial: dict
+    sensitivity: pd.DataFrame
+    kinematics: pd.DataFrame
+    history: list[float]
+
+
+def _peaks(knee, result) -> dict:
+    out = {}
+    for pair in knee.contacts:
+        out[f"{pair.name}_peak_N"] = max(float(np.linalg.norm(s.contacts[pair.name].force_n)) for s in result.states)
+    for b, idx in knee.strands.bundles.items():
+        out[f"{b}_peak_N"] = max(float(s.strand_force_n[idx].sum()) for s in result.states)
+    return out
+
+
+def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, parameters: list[Parameter],
+              settings: CalibrationSettings | None = None, equilibrium: EquilibriumSettings | None = None,
+              progress=None) -> CalibrationResult:
+    settings = settings or CalibrationSettings()
+    function = functools.partial(evaluate, spec=spec, measured=measured, loads=loads, settings=settings,
+                                 equilibrium=equilibrium)
+    points = latin_hypercube(parameters, settings.design_points, settings.seed)
+    evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress)
+    check_failures(evaluations, settings.max_failed_fraction)
+    if settings.refinement_calls:
+        evaluations += refine(function, parameters, evaluations, settings.refinement_calls, settings.batch,
+                              settings.seed, settings.workers, progress)
+        check_failures(evaluations, settings.max_failed_fraction)
+    found = best(evaluations)
+    history = list(np.minimum.accumulate([float(e.result["objective"]) if e.ok else np.inf for e in evaluations]))
+    nominal = {p.name: p.nominal for p in parameters}
+    initial = evaluate(nominal, spec, measured, loads, settings, equilibrium, details=True)
+    calibrated = evaluate(found.values, spec, measured, loads, settings, equilibrium, details=True)
+
+    # sensitivity at +-1 sd of each parameter
+    rows = []
+    base = {k: v for k, v in calibrated.items() if not k.startswith("_")}
+    base_peaks = _peaks(calibrated["_knee"], calibrated["_result"])
+    for p in parameters:
+        for sign in (-1.0, 1.0):
+            values = dict(found.values)
+            values[p.name] = float(np.clip(values[p.name] + sign * p.sd, p.lower, p.upper))
+            try:
+                run = evaluate(values, spec, measured, loads, settings, equilibrium, details=True)
+            except Exception as exc:            # reported, not hidden
+                rows.append({"parameter": p.name, "step_sd": sign, "value": values[p.name], "status": "failed",
+                             "message": f"{type(exc).__name__}: {exc}"})
+                continue
+            row = {"parameter": p.name, "step_sd": sign, "value": values[p.name], "status": "ok", "message": ""}
+            row.update({f"delta_{k}": v - base[k] for k, v in run.items() if not k.startswith("_")})
+            peaks = _peaks(run["_knee"], run["_result"])
+            row.update({f"delta_{k}": peaks[k] - base_peaks[k] for k in peaks})
+            rows.append(row)
+    sensitivity = pd.DataFrame(rows)
+
+    # kinematics: measured, initial, calibrated, ACL- and PCL-deficient
+    frames = np.arange(measured.n_frames) if settings.frames is None else np.asarray(settings.frames)
+    table = {"time_s": measured.time_s[frames], "flexion_deg": np.rad2deg(measured.flexion_rad[frames])}
+    for column, values in measured.tibiofemoral.items():
+        table[f"measured_tf_{column}"] = values[frames]
+    for label, run in (("initial", initial), ("calibrated", calibrated)):
+        for column, values in model_kinematics(run["_knee"], run["_result"]).items():
+            table[f"{label}_tf_{column}"] = values
+    for label, bundles in (("acl_deficient", settings.acl_bundles), ("pcl_deficient", settings.pcl_bundles)):
+        present = [b for b in bundles if b in calibrated["_knee"].strands.bundles]
+        if not present:
+            continue
+        knee = apply_parameters(calibrated["_knee"], {f"{b}.stiffness": 0.0 for b in present})
+        try:
+            result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
+        except Exception as exc:
+            log.warning("%s run failed: %s", label, exc)
+            continue
+        for column, values in model_kinematics(knee, result).items():
+            table[f"{label}_tf_{column}"] = values
+    initial_error = {k: v for k, v in initial.items() if not k.startswith("_")}
+    return CalibrationResult(parameters, evaluations, found, initial_error, sensitivity, pd.DataFrame(table), history)
