@@ -119,6 +119,14 @@ def _cmd_knee(args) -> dict:
     return {k: qc[k] for k in ("simulation", "frames", "converged", "max_abs_residual", "pressure_maps")}
 
 
+def _cmd_calibrate(args) -> dict:
+    from .calibrate.stage import run_calibration
+
+    section = dict(_read_config(args.config).get("calibration", {}))
+    qc = run_calibration(args.knee, args.trial, args.loads, args.out, section, geometry_dir=args.geometry)
+    return {k: qc[k] for k in ("best_objective", "initial", "evaluations", "failed", "wall_s")}
+
+
 def _cmd_osim(args) -> dict:
     from .ms.osim import parse_osim
 
@@ -208,6 +216,19 @@ def build_parser() -> argparse.ArgumentParser:
             cmd.add_argument("--loads", type=float, nargs="+", required=True,
                              help="load values: N for the drawer (+ anterior), N m for torques (+ varus, + internal)")
         cmd.set_defaults(func=_cmd_knee)
+
+    cal = sub.add_parser("calibrate", help="stage 3: calibrate ligament properties to a knee-extension trial "
+                                           "(Latin hypercube, Bayesian refinement, sensitivity)")
+    cal.add_argument("--knee", required=True, help="the knee: an OpenSim-JAM .osim (assembled or reference)")
+    cal.add_argument("--trial", required=True, help="measured kinematics: CSV of Grood & Suntay columns, or an "
+                                                     "OpenSim .sto of body transforms")
+    cal.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (time_s, <muscle>_N), or 'none' "
+                                                     "(muscles at calibration.activation)")
+    cal.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
+    cal.add_argument("--out", required=True, help="output folder (doe.csv, calibrated.yaml, sensitivity.csv, "
+                                                   "kinematics.csv, qc.json)")
+    cal.add_argument("--config", help="YAML config; its 'calibration:' section is used")
+    cal.set_defaults(func=_cmd_calibrate)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
     osim.add_argument("model", help="OpenSim 4.x model file")

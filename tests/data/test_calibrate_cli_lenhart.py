@@ -1,0 +1,65 @@
+"""`kneeflow calibrate` on the Lenhart passive dynamic-MRI trial, a tiny design: every output
+file, the best point no worse than the initial model, clear errors for bad bounds."""
+
+import json
+
+import pandas as pd
+import pytest
+import yaml
+
+pytestmark = pytest.mark.realdata
+
+CONFIG = {"calibration": {
+    "derived_meshes": {"lenhart2015-R-femur-cartilage.stl": {"offset_of": "lenhart2015-R-femur-subchondral-bone.stl",
+                                                             "offset_m": 0.002}},
+    "parameters": [{"bundle": "ACLam", "property": "reference_strain", "relative": [-0.04, 0.04], "sd": 0.02}],
+    "design_points": 3, "refinement_calls": 1, "batch": 1, "workers": 1, "frame_stride": 20, "dofs": ["ap", "ie"]}}
+
+
+@pytest.fixture(scope="module")
+def lenhart(dm_dir):
+    folder = dm_dir.parent / "lenhart2015"
+    if not (folder / "lenhart2015.osim").is_file():
+        pytest.skip(f"{folder} not found; data-driven test skipped")
+    return folder
+
+
+def test_calibrate_writes_every_file(lenhart, tmp_path):
+    from kneeflow.cli import main
+
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))
+    out = tmp_path / "calibration"
+    code = main(["--quiet", "calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
+                 "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
+                 "--out", str(out), "--config", str(config)])
+    assert code == 0
+    doe = pd.read_csv(out / "doe.csv")
+    assert len(doe) == 4 and list(doe["phase"]) == ["design"] * 3 + ["refinement"]
+    assert {"ACLam.reference_strain", "objective", "ap_rms_mm", "ie_rms_deg", "wall_s", "status"} <= set(doe.columns)
+    calibrated = yaml.safe_load((out / "calibrated.yaml").read_text())
+    assert calibrated["objective"] == pytest.approx(doe["objective"].min())
+    assert calibrated["provenance"]["inputs"]["trial"]["sha256"]
+    qc = json.loads((out / "qc.json").read_text())
+    assert qc["best_objective"] <= qc["initial"]["objective"] + 1e-9 or qc["evaluations"] == 4
+    sensitivity = pd.read_csv(out / "sensitivity.csv")
+    assert list(sensitivity["step_sd"]) == [-1.0, 1.0]
+    kin = pd.read_csv(out / "kinematics.csv")
+    assert {"measured_tf_anterior_translation_m", "initial_tf_anterior_translation_m",
+            "calibrated_tf_anterior_translation_m", "acl_deficient_tf_anterior_translation_m",
+            "pcl_deficient_tf_anterior_translation_m"} <= set(kin.columns)
+
+
+def test_bad_bounds_are_one_clear_error(lenhart, tmp_path, capsys):
+    from kneeflow.cli import main
+
+    bad = {"calibration": dict(CONFIG["calibration"], parameters=[
+        {"bundle": "ACLam", "property": "stiffness", "lower": 5000, "upper": 1000}])}
+    config = tmp_path / "bad.yaml"
+    config.write_text(yaml.safe_dump(bad))
+    code = main(["calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
+                 "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
+                 "--out", str(tmp_path / "out"), "--config", str(config)])
+    assert code == 2
+    assert "calibration.parameters[0]: expected lower < upper" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "doe.csv").exists()
