@@ -63,3 +63,24 @@ def test_bad_bounds_are_one_clear_error(lenhart, tmp_path, capsys):
     assert code == 2
     assert "calibration.parameters[0]: expected lower < upper" in capsys.readouterr().err
     assert not (tmp_path / "out" / "doe.csv").exists()
+
+
+def test_knee_simulate_with_calibrated_parameters(lenhart, tmp_path):
+    """`kneeflow knee simulate` runs another trial (elastic) with a calibrated.yaml."""
+    from kneeflow.cli import main
+
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))
+    params = tmp_path / "calibrated.yaml"
+    params.write_text(yaml.safe_dump({"parameters": {"ACLam.reference_strain": {"value": 0.01}}}))
+    out = tmp_path / "elastic"
+    code = main(["--quiet", "knee", "simulate", "--knee", str(lenhart / "lenhart2015.osim"), "--params", str(params),
+                 "--trial", str(lenhart / "dynamic_mri" / "elastic_body_transformations.sto"), "--loads", "none",
+                 "--out", str(out), "--config", str(config)])
+    assert code == 0
+    qc = json.loads((out / "qc.json").read_text())
+    assert qc["parameters"] == {"ACLam.reference_strain": 0.01} and all(qc["converged"])
+    assert {"ap_rms_mm", "ie_rms_deg"} <= set(qc["error"])
+    assert any("pf_internal_rotation_rad" in w for w in qc["warnings"])     # the elastic trial's patella
+    kin = pd.read_csv(out / "kinematics.csv")
+    assert "measured_tf_anterior_translation_m" in kin.columns and "knee_add_r" in kin.columns

@@ -97,6 +97,13 @@ def _cmd_ms(args) -> dict:
 def _cmd_knee(args) -> dict:
     from .knee.stage import run_simulation
 
+    if args.knee_command == "simulate":
+        from .calibrate.stage import run_trial_simulation
+
+        section = dict(_read_config(args.config).get("calibration", {}))
+        qc = run_trial_simulation(args.knee, args.params, args.trial, args.loads, args.out, section,
+                                  geometry_dir=args.geometry)
+        return {k: qc[k] for k in ("simulation", "frames", "error", "parameters")}
     if args.knee_command == "assemble":
         from .knee.assemble import run_assemble
 
@@ -199,6 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
     assemble.add_argument("--out", required=True, help="output folder: knee.osim, geometry/, assembly.json")
     assemble.add_argument("--config", help="YAML config; its 'knee_assembly:' section is used")
     assemble.set_defaults(func=_cmd_knee)
+    simulate = knee_sub.add_parser("simulate", help="a measured trial with given ligament parameters "
+                                                    "(calibrated.yaml): kinematics vs measured, forces, pressure")
+    simulate.add_argument("--knee", required=True, help="the knee .osim")
+    simulate.add_argument("--params", required=True, help="calibrated.yaml of the calibration, or 'none'")
+    simulate.add_argument("--trial", required=True, help="measured kinematics (.csv or .sto of body transforms)")
+    simulate.add_argument("--loads", required=True, help="muscle_forces.csv of the trial, or 'none'")
+    simulate.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
+    simulate.add_argument("--out", required=True, help="output folder")
+    simulate.add_argument("--config", help="YAML config; its 'calibration:' section (contact, posture, ...) is used")
+    simulate.set_defaults(func=_cmd_knee)
     for name, help_text in (("passive-flexion", "flex the knee from 0 deg, muscles at a low activation, gravity on"),
                             ("laxity", "anterior drawer, varus-valgus or internal-external load sweep at one flexion")):
         cmd = knee_sub.add_parser(name, help=help_text)

@@ -118,3 +118,65 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
         result.kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         write_json(tmp / "qc.json", qc)
     return qc
+
+
+def read_calibrated(path) -> dict[str, float]:
+    """{parameter name: value} from a ``calibrated.yaml``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "--params", "an existing calibrated.yaml", "no such file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+        return {name: float(entry["value"]) for name, entry in data["parameters"].items()}
+    except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError):
+        raise InputError(path, "parameters", "the calibration's calibrated.yaml (parameters: {name: {value: ...}})",
+                         "unreadable") from None
+
+
+def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
+                         geometry_dir=None) -> dict:
+    """Any trial with given parameters (``kneeflow knee simulate``): the knee stage's files
+    (kinematics.csv with the measured columns alongside, forces.csv, pressure maps, qc.json with
+    the RMS per DOF)."""
+    from ..knee.stage import forces_table, kinematics_table, write_pressure_maps
+    from .parameters import apply_parameters
+    from .trial import kinematic_error, simulate_trial
+
+    section = dict(config_section or {})
+    knee_path = Path(knee_path)
+    if not knee_path.is_file():
+        raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
+    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
+    spec = KneeSpec(str(knee_path), section.get("contact", "ef"), str(geometry_dir) if geometry_dir else None, derived)
+    knee = spec.build()
+    values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
+    knee = apply_parameters(knee, values)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        measured = read_measured_kinematics(trial_path, knee)
+    load_kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
+                   "posture": dict(section.get("posture") or {})}
+    loads = TrialLoads(**load_kwargs) if loads_path is None or str(loads_path).lower() == "none" \
+        else read_muscle_forces(loads_path, **load_kwargs)
+    stride = int(section.get("frame_stride", 1))
+    frames = np.arange(0, measured.n_frames, stride)
+    result = simulate_trial(knee, measured, loads, EquilibriumSettings(**section.get("equilibrium", {})), frames)
+    dofs = tuple(d for d in section.get("dofs", ("ap", "ie", "vv", "ml", "si"))
+                 if {"ap": "anterior_translation_m", "ie": "internal_rotation_rad", "vv": "adduction_rad",
+                     "ml": "lateral_translation_m", "si": "superior_translation_m"}[d] in measured.tibiofemoral)
+    error = kinematic_error(knee, result, measured, frames, dofs)
+    kin = kinematics_table(knee, result)
+    for column, v in measured.tibiofemoral.items():
+        kin[f"measured_tf_{column}"] = v[frames]
+    qc = {"simulation": "trial", "frames": len(frames), "converged": [bool(s.converged) for s in result.states],
+          "error": error, "parameters": values, "warnings": [str(w.message) for w in caught] + measured.warnings,
+          "seconds_per_frame": result.seconds,
+          "provenance": provenance(section, {"knee": knee_path, "trial": trial_path,
+                                             **({"params": params_path} if values else {}),
+                                             **({"loads": loads_path} if loads.source else {})})}
+    with staged_directory(out_dir, subdirs=("pressure",)) as tmp:
+        kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
+        forces_table(knee, result).to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
+        qc["pressure_maps"] = write_pressure_maps(knee, result, [len(frames) - 1], tmp / "pressure")
+        write_json(tmp / "qc.json", qc)
+    return qc
