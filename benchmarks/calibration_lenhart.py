@@ -1,0 +1,112 @@
+"""Benchmark: calibrate lenhart2015.osim on the passive dynamic-MRI trial, then simulate the
+elastic trial with the calibrated parameters.
+
+Writes ``benchmarks/results/calibration_lenhart.json``: RMS per DOF (AP, IE, VV, ML, SI) before
+calibration (the model's own ligament properties) and after, for both trials, the calibrated
+parameters, the design size and wall time, and every loading and modelling assumption. Targets
+(issue 5): after calibration on ``passive`` AP <= 1.0 mm and IE <= 2 deg RMS; on ``elastic``
+AP <= 2 mm and IE <= 3 deg RMS.
+
+Usage: ``.venv/bin/python benchmarks/calibration_lenhart.py [--design 24] [--refine 12] [--stride 3]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+LENHART = REPO.parent / "shared" / "data" / "lenhart2015"
+TARGETS = {"passive": {"ap_rms_mm": 1.0, "ie_rms_deg": 2.0}, "elastic": {"ap_rms_mm": 2.0, "ie_rms_deg": 3.0}}
+CARTILAGE_MM = 2.0
+BUNDLES = ("ACLam", "ACLpl", "PCLal", "PCLpm", "MCLs", "MCLd", "LCL")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--design", type=int, default=24)
+    parser.add_argument("--refine", type=int, default=12)
+    parser.add_argument("--stride", type=int, default=3, help="use every k-th measured frame")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_lenhart.json"))
+    args = parser.parse_args(argv)
+    if not (LENHART / "lenhart2015.osim").is_file():
+        print(f"calibration_lenhart: {LENHART} not found (../shared/data absent); benchmark skipped", file=sys.stderr)
+        return 0
+    sys.path.insert(0, str(REPO / "workflow"))
+    warnings.simplefilter("ignore")
+    from kneeflow.calibrate.calibrate import CalibrationSettings, KneeSpec, calibrate, evaluate
+    from kneeflow.calibrate.measured import read_measured_kinematics
+    from kneeflow.calibrate.parameters import parameter_space
+    from kneeflow.calibrate.trial import TrialLoads
+
+    spec = KneeSpec(str(LENHART / "lenhart2015.osim"), "ef",
+                    derived_meshes=(("lenhart2015-R-femur-cartilage.stl", "lenhart2015-R-femur-subchondral-bone.stl",
+                                     CARTILAGE_MM * 1e-3),))
+    knee = spec.build()
+    trials = {t: read_measured_kinematics(LENHART / "dynamic_mri" / f"{t}_body_transformations.sto", knee)
+              for t in ("passive", "elastic")}
+    loads = TrialLoads(activation=0.02, gravity=False)
+    entries = [{"bundle": b, "property": "reference_strain", "relative": [-0.06, 0.06], "sd": 0.02} for b in BUNDLES]
+    parameters = parameter_space(entries, knee)
+    dofs = ("ap", "ie", "vv", "ml", "si")
+    settings = CalibrationSettings(design_points=args.design, refinement_calls=args.refine, batch=args.workers,
+                                   workers=args.workers, dofs=("ap", "ie"), weights={"ap": 1.0, "ie": 0.5},
+                                   frames=tuple(range(0, trials["passive"].n_frames, args.stride)))
+    t0 = time.perf_counter()
+    result = calibrate(spec, trials["passive"], loads, parameters, settings,
+                       progress=lambda e, i, n: print(f"{e.phase} {i}/{n}: objective "
+                                                      f"{e.result.get('objective', float('nan')):.4f} "
+                                                      f"({e.wall_s:.1f} s){' FAILED ' + e.error if e.error else ''}",
+                                                      flush=True))
+    wall = time.perf_counter() - t0
+    report = {}
+    for name, measured in trials.items():
+        frames = tuple(range(0, measured.n_frames, args.stride))
+        full = CalibrationSettings(dofs=dofs, frames=frames)
+        nominal = {p.name: p.nominal for p in parameters}
+        before = evaluate(nominal, spec, measured, loads, full)
+        after = evaluate(result.best.values, spec, measured, loads, full)
+        report[name] = {"before": before, "after": after,
+                        "targets": TARGETS[name],
+                        "meets_targets": all(after[k] <= v for k, v in TARGETS[name].items()),
+                        "frames": len(frames), "warnings": measured.warnings}
+    figures = {
+        "model": "lenhart2015.osim, elastic-foundation cartilage contact (nonlinear, two layers)",
+        "assumptions": {
+            "femoral_cartilage": f"not in the data: the subchondral surface offset by {CARTILAGE_MM} mm (uniform layer)",
+            "other_cartilage": "tibial and patellar cartilage thickness per triangle from their bone meshes",
+            "loads_passive": "no measured muscle forces: every knee muscle at 2 % activation (rigid tendon); "
+                             "gravity off (the shank's weight acts in an unknown direction in the scanner)",
+            "loads_elastic": "the elastic band's resistance and the quadriceps force it drew were not measured: "
+                             "the same loading as passive (so the elastic prediction lacks its extensor load)",
+            "patella": "the elastic trial's patellar record is implausible (see warnings): patellofemoral "
+                       "coordinates are not in any objective",
+            "objective": "RMS of AP (mm) + 0.5 x RMS of IE (deg) over every "
+                         f"{args.stride}th frame of the passive trial",
+            "registration": "the dynamic-MRI body transforms are the model's bone frames (as distributed)"},
+        "parameters": [{"name": p.name, "lower": p.lower, "upper": p.upper, "nominal": p.nominal,
+                        "calibrated": result.best.values[p.name]} for p in parameters],
+        "design_points": args.design, "refinement_calls": args.refine, "evaluations": len(result.evaluations),
+        "failed": sum(not e.ok for e in result.evaluations), "calibration_wall_s": wall,
+        "trials": report,
+        "sensitivity": result.sensitivity.to_dict(orient="records"),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from kneeflow.provenance import to_jsonable
+    out.write_text(json.dumps(to_jsonable(figures), indent=2) + "\n")
+    for name, r in report.items():
+        print(name, "before", {k: round(v, 3) for k, v in r["before"].items()},
+              "after", {k: round(v, 3) for k, v in r["after"].items()}, "meets", r["meets_targets"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
