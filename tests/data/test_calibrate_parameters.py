@@ -55,3 +55,25 @@ def test_applied_reference_strain_and_stiffness(dm_knee):
     assert dm_knee.strands is not knee.strands                      # the original is unchanged
     with pytest.raises(InputError, match="bundles of the knee"):
         apply_parameters(dm_knee, {"NOPE.stiffness": 1.0})
+
+
+def test_attachment_offsets_move_the_bundle_along_the_bone_axis(dm_knee):
+    from kneeflow.calibrate.parameters import apply_parameters, nominal_values, parameter_space
+
+    space = parameter_space([{"bundle": "PCLpm", "property": "tibial_offset_ap_mm", "lower": -4, "upper": 4}], dm_knee)
+    assert space[0].name == "PCLpm.tibial_offset_ap_m" and space[0].upper == pytest.approx(0.004)
+    moved = apply_parameters(dm_knee, {"PCLpm.tibial_offset_ap_m": 0.003})
+    name = [n for n, b in zip(dm_knee.strands.names, dm_knee.strands.bundle) if b == "PCLpm"][0]
+
+    def tibial_point(knee):
+        point = [p for p in knee.osim.ligaments[name].path.points if p.body == knee.tibia][0]
+        return point.frame_in_body[:3, :3] @ point.location + point.frame_in_body[:3, 3]
+
+    np.testing.assert_allclose(tibial_point(moved) - tibial_point(dm_knee), [0.003, 0.0, 0.0], atol=1e-12)
+    # the bundle keeps its reference strain; other bundles and the original knee are untouched
+    assert nominal_values(moved)["PCLpm"]["reference_strain"] == pytest.approx(
+        nominal_values(dm_knee)["PCLpm"]["reference_strain"], abs=1e-12)
+    q = dm_knee.coordinate_matrix(0.5, dm_knee.default_secondary()[None])
+    before, after = dm_knee.ligament_paths.lengths(q)[0], moved.ligament_paths.lengths(q)[0]
+    changed = np.flatnonzero(np.abs(after - before) > 1e-9)
+    assert changed.size and {dm_knee.strands.bundle[i] for i in changed} == {"PCLpm"}

@@ -8,6 +8,10 @@ A parameter is one property of one ligament bundle:
   coordinates), setting every strand's slack length l0 = l_ref / (1 + e_ref) (Blankevoort et al.
   1991; DESIGN.md "The knee model"). Bounds may be given as a stretch ratio l_ref / l0 (Ali et al.
   2020 quote 0.85-1.15 for ACLam): ``reference_stretch`` in config is converted, e = stretch - 1.
+* ``femoral_offset_ap_mm`` / ``tibial_offset_ap_mm``: the bundle's femoral (tibial) attachments
+  moved along that bone's anterior (body X) axis, bounds in mm in config, metres inside
+  (``femoral_offset_ap_m``); nominal 0. Reference strains are taken after the move, so a moved
+  bundle keeps its reference strain unless that is calibrated too.
 
 Config (``calibration.parameters``), one entry per parameter::
 
@@ -31,7 +35,8 @@ import numpy as np
 
 from ..errors import InputError
 
-PROPERTIES = ("stiffness", "reference_strain", "reference_stretch")
+PROPERTIES = ("stiffness", "reference_strain", "reference_stretch", "femoral_offset_ap_mm", "tibial_offset_ap_mm")
+OFFSETS = {"femoral_offset_ap_m": "femur", "tibial_offset_ap_m": "tibia"}
 
 
 @dataclass(frozen=True)
@@ -87,16 +92,18 @@ def parameter_space(entries: list[dict], knee) -> list[Parameter]:
                              repr(bundle))
         if prop not in PROPERTIES:
             raise InputError(None, f"{where}.property", f"one of {', '.join(PROPERTIES)}", repr(prop))
-        key = "reference_strain" if prop == "reference_stretch" else prop
-        base = nominal[bundle][key]
+        key = {"reference_stretch": "reference_strain", "femoral_offset_ap_mm": "femoral_offset_ap_m",
+               "tibial_offset_ap_mm": "tibial_offset_ap_m"}.get(prop, prop)
+        scale = 1e-3 if key in OFFSETS else 1.0
+        base = nominal[bundle].get(key, 0.0)
         if "relative" in entry:
             rel = entry["relative"]
             if not (isinstance(rel, (list, tuple)) and len(rel) == 2):
                 raise InputError(None, f"{where}.relative", "[low, high]", repr(rel))
             lo, hi = (_number({"v": v}, "v", f"{where}.relative") for v in rel)
-            lower, upper = (base * lo, base * hi) if key == "stiffness" else (base + lo, base + hi)
+            lower, upper = (base * lo, base * hi) if key == "stiffness" else (base + scale * lo, base + scale * hi)
         else:
-            lower, upper = _number(entry, "lower", where), _number(entry, "upper", where)
+            lower, upper = scale * _number(entry, "lower", where), scale * _number(entry, "upper", where)
             if prop == "reference_stretch":
                 if lower <= 0:
                     raise InputError(None, f"{where}.lower", "a stretch ratio l_ref / l0 > 0", lower)
@@ -107,7 +114,7 @@ def parameter_space(entries: list[dict], knee) -> list[Parameter]:
             raise InputError(None, f"{where}.lower", "a non-negative stiffness (N per unit strain)", lower)
         if key == "reference_strain" and lower <= -1:
             raise InputError(None, f"{where}.lower", "a reference strain above -1", lower)
-        sd = _number(entry, "sd", where) if "sd" in entry else 0.25 * (upper - lower)
+        sd = scale * _number(entry, "sd", where) if "sd" in entry else 0.25 * (upper - lower)
         if sd <= 0:
             raise InputError(None, f"{where}.sd", "a positive standard deviation", sd)
         name = f"{bundle}.{key}"
@@ -119,22 +126,61 @@ def parameter_space(entries: list[dict], knee) -> list[Parameter]:
 
 
 def apply_parameters(knee, values: dict[str, float]):
-    """A copy of ``knee`` with ``values`` ({"<bundle>.stiffness" | "<bundle>.reference_strain":
-    value}) applied: new strand stiffnesses and slack lengths (reference lengths at the knee's
-    default pose). The OpenSim model and contact models are shared, not copied."""
-    stiffness, strain = {}, {}
+    """A copy of ``knee`` with ``values`` ({"<bundle>.stiffness" | "<bundle>.reference_strain" |
+    "<bundle>.femoral_offset_ap_m" | "<bundle>.tibial_offset_ap_m": value}) applied: attachments
+    moved first (copies of the moved strands' paths; evaluators rebuilt), then stiffnesses and
+    slack lengths (reference lengths at the knee's default pose). The original is unchanged."""
+    stiffness, strain, offsets = {}, {}, {}
     for name, value in values.items():
         bundle, _, prop = name.partition(".")
         if prop == "stiffness":
             stiffness[bundle] = float(value)
         elif prop == "reference_strain":
             strain[bundle] = float(value)
+        elif prop in OFFSETS:
+            offsets[(bundle, OFFSETS[prop])] = float(value)
         else:
-            raise InputError(None, f"parameter {name}", "<bundle>.stiffness or <bundle>.reference_strain")
-    unknown = sorted((set(stiffness) | set(strain)) - set(knee.strands.bundles))
+            raise InputError(None, f"parameter {name}", "<bundle>.stiffness, .reference_strain, "
+                             ".femoral_offset_ap_m or .tibial_offset_ap_m")
+    unknown = sorted((set(stiffness) | set(strain) | {b for b, _ in offsets}) - set(knee.strands.bundles))
     if unknown:
         raise InputError(None, f"parameters {', '.join(unknown)}", "bundles of the knee "
                          f"({', '.join(knee.strands.bundles)})")
+    if any(v != 0.0 for v in offsets.values()):
+        # a moved bundle keeps its reference strain unless that is given too
+        before = nominal_values(knee)
+        for bundle, _ in offsets:
+            strain.setdefault(bundle, before[bundle]["reference_strain"])
+        knee = _moved_attachments(knee, offsets)
+    if not stiffness and not strain:
+        return knee
     q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
     lengths = knee.ligament_paths.lengths(q)[0]
     return replace(knee, strands=knee.strands.with_bundle_properties(lengths, stiffness, strain))
+
+
+def _moved_attachments(knee, offsets: dict):
+    """The knee with each (bundle, bone) offset applied to the bundle's points on that bone (its
+    femur or tibia body): along the body's X (anterior) axis, in metres."""
+    import copy
+
+    from ..ms.paths import PathSet
+
+    bodies = {"femur": knee.femur, "tibia": knee.tibia}
+    ligaments = dict(knee.osim.ligaments)
+    for index, name in enumerate(knee.strands.names):
+        moved = [(bodies[bone], d) for (bundle, bone), d in offsets.items()
+                 if bundle == knee.strands.bundle[index] and d != 0.0]
+        if not moved:
+            continue
+        ligament = copy.deepcopy(ligaments[name])
+        for body, d in moved:
+            for point in ligament.path.points:
+                if point.body == body:
+                    # location is in the point's frame: the body's X axis expressed in that frame
+                    axis = point.frame_in_body[:3, :3].T @ np.array([1.0, 0.0, 0.0])
+                    point.location = np.asarray(point.location, float) + d * axis
+        ligaments[name] = ligament
+    osim = replace(knee.osim, ligaments=ligaments)
+    paths = PathSet(osim, [osim.ligaments[n].path for n in knee.strands.names], list(knee.strands.names))
+    return replace(knee, osim=osim, ligament_paths=paths).finalize()
