@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     parser.add_argument("--refine", type=int, default=12)
     parser.add_argument("--stride", type=int, default=3, help="use every k-th measured frame")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--offsets", action="store_true",
+                        help="also calibrate the cruciates' tibial attachments along AP (+-4 mm)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_lenhart.json"))
     args = parser.parse_args(argv)
     if not (LENHART / "lenhart2015.osim").is_file():
@@ -54,6 +56,9 @@ def main(argv=None) -> int:
               for t in ("passive", "elastic")}
     loads = TrialLoads(activation=0.02, gravity=False)
     entries = [{"bundle": b, "property": "reference_strain", "relative": [-0.06, 0.06], "sd": 0.02} for b in BUNDLES]
+    if args.offsets:
+        entries += [{"bundle": b, "property": "tibial_offset_ap_mm", "lower": -4.0, "upper": 4.0, "sd": 1.5}
+                    for b in ("ACLam", "ACLpl", "PCLal", "PCLpm")]
     parameters = parameter_space(entries, knee)
     dofs = ("ap", "ie", "vv", "ml", "si")
     settings = CalibrationSettings(design_points=args.design, refinement_calls=args.refine, batch=args.workers,
