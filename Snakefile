@@ -22,6 +22,7 @@ include: "rules/demo.smk"
 include: "rules/segment.smk"
 include: "rules/musculoskeletal.smk"
 include: "rules/knee.smk"
+include: "rules/calibrate.smk"
 
 
 rule all:

@@ -41,3 +41,19 @@ ms:                             # musculoskeletal stage (kneeflow ms)
   reserve_weight: 1.0
   volume_weighted: false        # activations weighted by muscle volume (COMAK)
   skip_unsupported: false       # skip .osim elements kneeflow cannot import (listed in qc.json)
+
+calibration:                    # knee-extension calibration (subjects with a calibration_trial)
+  design_points: 64             # maximin Latin hypercube size
+  refinement_calls: 30          # Gaussian-process / expected-improvement evaluations after it
+  batch: 2                      # refinement points asked at a time (= cores)
+  seed: 0
+  dofs: [ap, ie]                # DOFs in the objective: sum of weight x RMS (mm, deg)
+  weights: {ap: 1.0, ie: 0.5}
+  contact: ef
+  parameters:                   # bounds; reference_stretch = l_ref / l0 (Ali et al. 2020: 0.85-1.15)
+    - {bundle: ACLam, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
+    - {bundle: ACLpl, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
+    - {bundle: PCLal, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
+    - {bundle: PCLpm, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
+    - {bundle: MCLs, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
+    - {bundle: LCL, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}

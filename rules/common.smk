@@ -75,6 +75,9 @@ def all_targets():
             if "cad_femoral_component" in SUBJECTS[sid] and "cad_tibial_insert" in SUBJECTS[sid]:
                 targets += expand("results/{subject}/knee/passive_flexion/{name}", subject=sid,
                                   name=["kinematics.csv", "forces.csv", "qc.json"])
+        if "calibration_trial" in SUBJECTS[sid]:
+            targets += expand("results/{subject}/calibration/{name}", subject=sid,
+                              name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "kinematics.csv", "qc.json"])
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
                 targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)

@@ -69,3 +69,51 @@ properties:
       so_coordinates:
         type: array
         items: {type: string}
+  calibration:
+    type: object
+    additionalProperties: false
+    description: knee-extension calibration (kneeflow.calibrate; subjects with a calibration_trial)
+    properties:
+      parameters:
+        type: array
+        minItems: 1
+        items:
+          type: object
+          additionalProperties: false
+          required: [bundle, property]
+          properties:
+            bundle: {type: string}
+            property: {enum: [stiffness, reference_strain, reference_stretch, femoral_offset_ap_mm, tibial_offset_ap_mm]}
+            lower: {type: number}
+            upper: {type: number}
+            relative: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+            sd: {type: number, exclusiveMinimum: 0}
+      design_points: {type: integer, minimum: 2, maximum: 10000, default: 64}
+      refinement_calls: {type: integer, minimum: 0, maximum: 10000, default: 30}
+      batch: {type: integer, minimum: 1, maximum: 64, default: 2}
+      seed: {type: integer, minimum: 0, default: 0}
+      dofs:
+        type: array
+        items: {enum: [ap, ml, si, ie, vv]}
+        minItems: 1
+      weights:
+        type: object
+        additionalProperties: {type: number, minimum: 0}
+      frame_stride: {type: integer, minimum: 1, default: 1}
+      max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.25}
+      contact: {enum: [ef, fe], default: ef}
+      derived_meshes:
+        type: object
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          required: [offset_of, offset_m]
+          properties:
+            offset_of: {type: string}
+            offset_m: {type: number, exclusiveMinimum: 0, maximum: 0.02}
+      posture:
+        type: object
+        additionalProperties: {type: number}
+      activation: {type: number, minimum: 0, maximum: 1, default: 0.02}
+      gravity: {type: boolean, default: true}
+      equilibrium: {type: object}

@@ -15,3 +15,6 @@ properties:
   cad_tibial_insert: {type: string, description: "insert CAD in the tray's CAD frame"}
   cad_patellar_component: {type: string, description: "metal-backed patellar component only"}
   reference_meshes: {type: string, description: "folder of reference <structure>.stl (+ poses.json) for QC"}
+  knee_model: {type: string, description: "an OpenSim-JAM .osim knee to calibrate instead of the assembled knee"}
+  calibration_trial: {type: string, description: "measured knee-extension kinematics (.csv of Grood & Suntay columns or .sto of body transforms)"}
+  calibration_loads: {type: string, description: "muscle_forces.csv of that trial, ms:<trial> (the musculoskeletal stage's), or none"}

@@ -1,0 +1,24 @@
+"""Rule calibrate: knee-extension calibration of ligament properties (thin wrapper of
+kneeflow.calibrate.stage). The rule's threads are the design's worker processes, each
+single-threaded (BLAS too), so --cores N keeps N cores busy without oversubscription."""
+import os
+
+from kneeflow.calibrate.stage import run_calibration
+from kneeflow.snakemake_support import run_rule
+
+
+def main():
+    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[variable] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(1)
+    except ImportError:
+        pass
+    section = dict(snakemake.params.section)
+    section["workers"] = int(snakemake.threads)
+    run_calibration(snakemake.input.knee, snakemake.input.trial, snakemake.params.loads, snakemake.params.out,
+                    section)
+
+
+run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)
