@@ -50,7 +50,8 @@ calibration:                    # knee-extension calibration (subjects with a ca
   dofs: [ap, ie]                # DOFs in the objective: sum of weight x RMS (mm, deg)
   weights: {ap: 1.0, ie: 0.5}
   contact: ef
-  parameters:                   # bounds; reference_stretch = l_ref / l0 (Ali et al. 2020: 0.85-1.15)
+  parameters:                   # bundles of the knee calibrated (a TKR knee has no ACL: edit the list);
+                                # bounds; reference_stretch = l_ref / l0 (Ali et al. 2020: 0.85-1.15)
     - {bundle: ACLam, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
     - {bundle: ACLpl, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
     - {bundle: PCLal, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}

@@ -54,3 +54,16 @@ def test_failed_points_are_recorded_and_too_many_stop_the_design():
     check_failures(evaluations, max_failed_fraction=0.5)            # 2 of 8: the design goes on
     with pytest.raises(DesignFailed, match="2 of 8 evaluations failed"):
         check_failures(evaluations, max_failed_fraction=0.2)
+
+
+@pytest.mark.parametrize("section, message", [
+    ({"design_points": 1}, r"calibration\.design_points: expected an integer >= 2"),
+    ({"desing_points": 8}, r"calibration config: desing_points"),
+    ({"max_failed_fraction": 1.5}, r"calibration\.max_failed_fraction"),
+])
+def test_calibration_settings_are_checked(section, message):
+    from kneeflow.calibrate.stage import _settings
+    from kneeflow.errors import InputError
+
+    with pytest.raises(InputError, match=message):
+        _settings(section)
