@@ -1,0 +1,70 @@
+"""Benchmark: wall time of a calibration design on 1 and on 2 worker processes (lenhart2015.osim,
+passive dynamic-MRI trial), and the speed-up. Writes ``benchmarks/results/calibration_speedup.json``.
+Target (issue 5, stated for the demo subject): speed-up >= 1.7 on 2 cores.
+
+Usage: ``.venv/bin/python benchmarks/calibration_speedup.py [--points 8] [--stride 6]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+LENHART = REPO.parent / "shared" / "data" / "lenhart2015"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=8)
+    parser.add_argument("--stride", type=int, default=6)
+    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_speedup.json"))
+    args = parser.parse_args(argv)
+    if not (LENHART / "lenhart2015.osim").is_file():
+        print(f"calibration_speedup: {LENHART} not found; benchmark skipped", file=sys.stderr)
+        return 0
+    sys.path.insert(0, str(REPO / "workflow"))
+    warnings.simplefilter("ignore")
+    from kneeflow.calibrate.calibrate import CalibrationSettings, KneeSpec, evaluate
+    from kneeflow.calibrate.design import evaluate_points, latin_hypercube
+    from kneeflow.calibrate.measured import read_measured_kinematics
+    from kneeflow.calibrate.parameters import parameter_space
+    from kneeflow.calibrate.trial import TrialLoads
+
+    spec = KneeSpec(str(LENHART / "lenhart2015.osim"), "ef",
+                    derived_meshes=(("lenhart2015-R-femur-cartilage.stl", "lenhart2015-R-femur-subchondral-bone.stl",
+                                     0.002),))
+    knee = spec.build()
+    measured = read_measured_kinematics(LENHART / "dynamic_mri" / "passive_body_transformations.sto", knee)
+    parameters = parameter_space([{"bundle": b, "property": "reference_strain", "relative": [-0.05, 0.05]}
+                                  for b in ("ACLam", "PCLpm", "MCLs")], knee)
+    settings = CalibrationSettings(frames=tuple(range(0, measured.n_frames, args.stride)))
+    function = functools.partial(evaluate, spec=spec, measured=measured, loads=TrialLoads(gravity=False),
+                                 settings=settings)
+    points = latin_hypercube(parameters, args.points, seed=0)
+    figures = {"points": args.points, "frames_per_evaluation": len(settings.frames), "wall_s": {}}
+    objectives = {}
+    from kneeflow.calibrate import calibrate as calibrate_module
+    for workers in (2, 1):
+        calibrate_module._KNEES.clear()          # every process builds its knee once, inside the timing
+        start = time.perf_counter()
+        done = evaluate_points(function, parameters, points, "design", workers)
+        figures["wall_s"][str(workers)] = time.perf_counter() - start
+        objectives[workers] = [e.result.get("objective") for e in done]
+    figures["speedup_2_over_1"] = figures["wall_s"]["1"] / figures["wall_s"]["2"]
+    figures["same_objectives"] = objectives[1] == objectives[2]      # the result does not depend on the pool
+    figures["note"] = "each process builds the knee once, inside the timings (2 workers: two builds in parallel)"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(figures, indent=2) + "\n")
+    print(json.dumps(figures, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
