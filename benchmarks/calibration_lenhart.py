@@ -7,7 +7,10 @@ parameters, the design size and wall time, and every loading and modelling assum
 (issue 5): after calibration on ``passive`` AP <= 1.0 mm and IE <= 2 deg RMS; on ``elastic``
 AP <= 2 mm and IE <= 3 deg RMS.
 
-Usage: ``.venv/bin/python benchmarks/calibration_lenhart.py [--design 24] [--refine 12] [--stride 3]``
+Default: 7 reference strains (+-0.10 about the model's) and the 4 cruciate bundles' tibial AP
+attachments (+-7 mm), 32 + 16 evaluations on every 3rd frame, 2 workers.
+
+Usage: ``.venv/bin/python benchmarks/calibration_lenhart.py [--design 32] [--refine 16] [--stride 3] [--no-offsets]``
 """
 
 from __future__ import annotations
@@ -30,12 +33,15 @@ BUNDLES = ("ACLam", "ACLpl", "PCLal", "PCLpm", "MCLs", "MCLd", "LCL")
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--design", type=int, default=24)
-    parser.add_argument("--refine", type=int, default=12)
+    parser.add_argument("--design", type=int, default=32)
+    parser.add_argument("--refine", type=int, default=16)
     parser.add_argument("--stride", type=int, default=3, help="use every k-th measured frame")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--offsets", action="store_true",
-                        help="also calibrate the cruciates' tibial attachments along AP (+-4 mm)")
+    parser.add_argument("--no-offsets", dest="offsets", action="store_false",
+                        help="leave the cruciates' tibial AP attachments out (reference strains only)")
+    parser.add_argument("--offset-range-mm", type=float, default=7.0, help="AP offset bounds, +- (mm)")
+    parser.add_argument("--strain-range", type=float, default=0.10,
+                        help="reference strain bounds, +- about the model's values")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_lenhart.json"))
     args = parser.parse_args(argv)
     if not (LENHART / "lenhart2015.osim").is_file():
@@ -55,10 +61,11 @@ def main(argv=None) -> int:
     trials = {t: read_measured_kinematics(LENHART / "dynamic_mri" / f"{t}_body_transformations.sto", knee)
               for t in ("passive", "elastic")}
     loads = TrialLoads(activation=0.02, gravity=False)
-    entries = [{"bundle": b, "property": "reference_strain", "relative": [-0.06, 0.06], "sd": 0.02} for b in BUNDLES]
+    entries = [{"bundle": b, "property": "reference_strain", "relative": [-args.strain_range, args.strain_range],
+                "sd": 0.02} for b in BUNDLES]
     if args.offsets:
-        entries += [{"bundle": b, "property": "tibial_offset_ap_mm", "lower": -4.0, "upper": 4.0, "sd": 1.5}
-                    for b in ("ACLam", "ACLpl", "PCLal", "PCLpm")]
+        entries += [{"bundle": b, "property": "tibial_offset_ap_mm", "lower": -args.offset_range_mm,
+                     "upper": args.offset_range_mm, "sd": 1.5} for b in ("ACLam", "ACLpl", "PCLal", "PCLpm")]
     parameters = parameter_space(entries, knee)
     dofs = ("ap", "ie", "vv", "ml", "si")
     settings = CalibrationSettings(design_points=args.design, refinement_calls=args.refine, batch=args.workers,

@@ -10,18 +10,15 @@ import yaml
 pytestmark = pytest.mark.realdata
 
 CONFIG = {"calibration": {
-    "derived_meshes": {"lenhart2015-R-femur-cartilage.stl": {"offset_of": "lenhart2015-R-femur-subchondral-bone.stl",
-                                                             "offset_m": 0.002}},
+    "derived_meshes": None,                        # the lenhart_derived fixture
     "parameters": [{"bundle": "ACLam", "property": "reference_strain", "relative": [-0.04, 0.04], "sd": 0.02}],
     "design_points": 3, "refinement_calls": 1, "batch": 1, "workers": 1, "frame_stride": 20, "dofs": ["ap", "ie"]}}
 
 
 @pytest.fixture(scope="module")
-def lenhart(dm_dir):
-    folder = dm_dir.parent / "lenhart2015"
-    if not (folder / "lenhart2015.osim").is_file():
-        pytest.skip(f"{folder} not found; data-driven test skipped")
-    return folder
+def lenhart(lenhart_dir, lenhart_derived):
+    CONFIG["calibration"]["derived_meshes"] = lenhart_derived
+    return lenhart_dir
 
 
 def test_calibrate_writes_every_file(lenhart, tmp_path):

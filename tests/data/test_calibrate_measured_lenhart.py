@@ -9,12 +9,9 @@ pytestmark = pytest.mark.realdata
 
 
 @pytest.fixture(scope="module")
-def lenhart_knee(dm_dir):
-    folder = dm_dir.parent / "lenhart2015"
-    if not (folder / "lenhart2015.osim").is_file():
-        pytest.skip(f"{folder} not found; data-driven test skipped")
+def lenhart_knee(lenhart_dir):
     from kneeflow.knee.model import knee_from_osim
-    return folder, knee_from_osim(folder / "lenhart2015.osim", contact="none")
+    return lenhart_dir, knee_from_osim(lenhart_dir / "lenhart2015.osim", contact="none")
 
 
 @pytest.mark.parametrize("trial", ["passive", "elastic"])

@@ -9,18 +9,14 @@ import pytest
 from kneeflow.errors import InputError
 
 pytestmark = pytest.mark.realdata
-DERIVED = {"lenhart2015-R-femur-cartilage.stl": {"offset_of": "lenhart2015-R-femur-subchondral-bone.stl",
-                                                 "offset_m": 0.002}}
 
 
 @pytest.fixture(scope="module")
-def lenhart(dm_dir):
-    folder = dm_dir.parent / "lenhart2015"
-    if not (folder / "lenhart2015.osim").is_file():
-        pytest.skip(f"{folder} not found; data-driven test skipped")
+def lenhart(lenhart_dir, lenhart_derived):
+    folder = lenhart_dir
     from kneeflow.calibrate.measured import read_measured_kinematics
     from kneeflow.knee.model import knee_from_osim
-    knee = knee_from_osim(folder / "lenhart2015.osim", contact="ef", derived_meshes=DERIVED)
+    knee = knee_from_osim(folder / "lenhart2015.osim", contact="ef", derived_meshes=lenhart_derived)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         measured = read_measured_kinematics(folder / "dynamic_mri" / "passive_body_transformations.sto", knee)

@@ -10,16 +10,6 @@ import pytest
 
 pytestmark = pytest.mark.realdata
 
-DERIVED = {"lenhart2015-R-femur-cartilage.stl": {"offset_of": "lenhart2015-R-femur-subchondral-bone.stl",
-                                                 "offset_m": 0.002}}
-
-
-@pytest.fixture(scope="module")
-def lenhart_dir(dm_dir):
-    folder = dm_dir.parent / "lenhart2015"
-    if not (folder / "lenhart2015.osim").is_file():
-        pytest.skip(f"{folder} not found; data-driven test skipped")
-    return folder
 
 
 def test_missing_femoral_cartilage_is_a_clear_error_without_a_derivation(lenhart_dir):
@@ -30,11 +20,11 @@ def test_missing_femoral_cartilage_is_a_clear_error_without_a_derivation(lenhart
         knee_from_osim(lenhart_dir / "lenhart2015.osim", contact="ef")
 
 
-def test_passive_flexion_with_derived_femoral_cartilage(lenhart_dir, tmp_path):
+def test_passive_flexion_with_derived_femoral_cartilage(lenhart_dir, lenhart_derived, tmp_path):
     from kneeflow.knee.stage import run_simulation
 
     qc = run_simulation(lenhart_dir / "lenhart2015.osim", tmp_path, "passive-flexion",
-                        config_section={"step_deg": 15.0, "derived_meshes": DERIVED}, max_flexion_deg=45.0)
+                        config_section={"step_deg": 15.0, "derived_meshes": lenhart_derived}, max_flexion_deg=45.0)
     assert qc["frames"] == 4 and all(qc["converged"])
     written = json.loads((tmp_path / "qc.json").read_text())
     assumptions = " ".join(written["assumptions"])

@@ -59,6 +59,20 @@ def _settings(section: dict) -> CalibrationSettings:
     return CalibrationSettings(**kwargs)
 
 
+def _knee_spec(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
+    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
+    return KneeSpec(str(knee_path), section.get("contact", "ef"), str(geometry_dir) if geometry_dir else None, derived)
+
+
+def _trial_loads(loads_path, section: dict) -> TrialLoads:
+    """The trial's loads: a muscle_forces.csv, or 'none' (muscles at ``activation``)."""
+    kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
+              "posture": dict(section.get("posture") or {})}
+    if loads_path is None or str(loads_path).lower() == "none":
+        return TrialLoads(**kwargs)
+    return read_muscle_forces(loads_path, **kwargs)
+
+
 def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
                     geometry_dir=None) -> dict:
     """Calibrate the knee at ``knee_path`` (.osim) to the trial; write the files into ``out_dir``."""
@@ -67,20 +81,14 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
     knee_path, out_dir = Path(knee_path), Path(out_dir)
     if not knee_path.is_file():
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
-    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
-    spec = KneeSpec(str(knee_path), section.get("contact", "ef"), str(geometry_dir) if geometry_dir else None, derived)
+    spec = _knee_spec(knee_path, section, geometry_dir)
     t0 = time.perf_counter()
     knee = spec.build()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)
     read_warnings = [str(w.message) for w in caught] + list(measured.warnings)
-    load_kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
-                   "posture": dict(section.get("posture") or {})}
-    if loads_path is None or str(loads_path).lower() == "none":
-        loads = TrialLoads(**load_kwargs)
-    else:
-        loads = read_muscle_forces(loads_path, **load_kwargs)
+    loads = _trial_loads(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     if stride < 1:
         raise InputError(None, "calibration.frame_stride", "an integer >= 1", stride)
@@ -146,18 +154,13 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     knee_path = Path(knee_path)
     if not knee_path.is_file():
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
-    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
-    spec = KneeSpec(str(knee_path), section.get("contact", "ef"), str(geometry_dir) if geometry_dir else None, derived)
-    knee = spec.build()
+    knee = _knee_spec(knee_path, section, geometry_dir).build()
     values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
     knee = apply_parameters(knee, values)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)
-    load_kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
-                   "posture": dict(section.get("posture") or {})}
-    loads = TrialLoads(**load_kwargs) if loads_path is None or str(loads_path).lower() == "none" \
-        else read_muscle_forces(loads_path, **load_kwargs)
+    loads = _trial_loads(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     frames = np.arange(0, measured.n_frames, stride)
     result = simulate_trial(knee, measured, loads, EquilibriumSettings(**section.get("equilibrium", {})), frames)
