@@ -138,7 +138,6 @@ class _Evaluator:
         self.masses = {b: knee.osim.bodies[b].mass for b in knee.gravity_bodies if b in knee.osim.bodies}
         self.reference_tibia = None
         self._masks: dict = {}
-        self.posture_q = knee.coordinate_matrix(0.0, knee.default_secondary()[None])[0]
         self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
         self.frozen = settings.path_derivative == "frozen"
@@ -157,13 +156,14 @@ class _Evaluator:
         self._hessian_flexion = None
 
     def _batch(self, q: np.ndarray, steps: np.ndarray):
-        """Poses (and full coordinates when needed) of q and q + each row of ``steps``."""
-        from .fastpaths import secondary_values
+        """Poses (and full coordinates when needed) of q and q + each row of ``steps``. Only the
+        knee's two joints move (their coordinates are independent: checked at finalize), so their
+        twelve coordinates are all the joint transforms read."""
         knee = self.knee
         rows = np.vstack([q[None], q[None] + steps])
-        poses = knee.fast_poses(secondary_values(knee.osim, self.posture_q, knee.secondary, knee.flexion,
-                                                 self.flexion, rows), len(rows))
-        return rows, poses
+        values = {c: rows[:, j] for j, c in enumerate(knee.secondary)}
+        values[knee.flexion] = np.full(len(rows), self.flexion)
+        return rows, knee.fast_poses(values, len(rows))
 
     def freeze(self, q: np.ndarray) -> None:
         """Evaluate the paths exactly at q and freeze them there."""
