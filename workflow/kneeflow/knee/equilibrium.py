@@ -137,7 +137,6 @@ class _Evaluator:
         self.index = {c: i for i, c in enumerate(names)}
         self.masses = {b: knee.osim.bodies[b].mass for b in knee.gravity_bodies if b in knee.osim.bodies}
         self.reference_tibia = None
-        self._masks: dict = {}
         self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
         self.frozen = settings.path_derivative == "frozen"
