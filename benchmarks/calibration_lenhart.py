@@ -17,15 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-LENHART = REPO.parent / "shared" / "data" / "lenhart2015"
+from lenhart_setup import LENHART, REPO, available, lenhart_spec
 TARGETS = {"passive": {"ap_rms_mm": 1.0, "ie_rms_deg": 2.0}, "elastic": {"ap_rms_mm": 2.0, "ie_rms_deg": 3.0}}
 CARTILAGE_MM = 2.0
 BUNDLES = ("ACLam", "ACLpl", "PCLal", "PCLpm", "MCLs", "MCLd", "LCL")
@@ -44,19 +41,15 @@ def main(argv=None) -> int:
                         help="reference strain bounds, +- about the model's values")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_lenhart.json"))
     args = parser.parse_args(argv)
-    if not (LENHART / "lenhart2015.osim").is_file():
-        print(f"calibration_lenhart: {LENHART} not found (../shared/data absent); benchmark skipped", file=sys.stderr)
+    if not available("calibration_lenhart"):
         return 0
-    sys.path.insert(0, str(REPO / "workflow"))
     warnings.simplefilter("ignore")
-    from kneeflow.calibrate.calibrate import CalibrationSettings, KneeSpec, calibrate, evaluate
+    from kneeflow.calibrate.calibrate import CalibrationSettings, calibrate, evaluate
     from kneeflow.calibrate.measured import read_measured_kinematics
     from kneeflow.calibrate.parameters import parameter_space
     from kneeflow.calibrate.trial import TrialLoads
 
-    spec = KneeSpec(str(LENHART / "lenhart2015.osim"), "ef",
-                    derived_meshes=(("lenhart2015-R-femur-cartilage.stl", "lenhart2015-R-femur-subchondral-bone.stl",
-                                     CARTILAGE_MM * 1e-3),))
+    spec = lenhart_spec(CARTILAGE_MM)
     knee = spec.build()
     trials = {t: read_measured_kinematics(LENHART / "dynamic_mri" / f"{t}_body_transformations.sto", knee)
               for t in ("passive", "elastic")}

@@ -10,13 +10,11 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import sys
 import time
 import warnings
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-LENHART = REPO.parent / "shared" / "data" / "lenhart2015"
+from lenhart_setup import REPO, available, lenhart_spec, passive_trial
 
 
 def main(argv=None) -> int:
@@ -25,22 +23,17 @@ def main(argv=None) -> int:
     parser.add_argument("--stride", type=int, default=6)
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_speedup.json"))
     args = parser.parse_args(argv)
-    if not (LENHART / "lenhart2015.osim").is_file():
-        print(f"calibration_speedup: {LENHART} not found; benchmark skipped", file=sys.stderr)
+    if not available("calibration_speedup"):
         return 0
-    sys.path.insert(0, str(REPO / "workflow"))
     warnings.simplefilter("ignore")
-    from kneeflow.calibrate.calibrate import CalibrationSettings, KneeSpec, evaluate
+    from kneeflow.calibrate.calibrate import CalibrationSettings, evaluate
     from kneeflow.calibrate.design import evaluate_points, latin_hypercube
-    from kneeflow.calibrate.measured import read_measured_kinematics
     from kneeflow.calibrate.parameters import parameter_space
     from kneeflow.calibrate.trial import TrialLoads
 
-    spec = KneeSpec(str(LENHART / "lenhart2015.osim"), "ef",
-                    derived_meshes=(("lenhart2015-R-femur-cartilage.stl", "lenhart2015-R-femur-subchondral-bone.stl",
-                                     0.002),))
+    spec = lenhart_spec()
     knee = spec.build()
-    measured = read_measured_kinematics(LENHART / "dynamic_mri" / "passive_body_transformations.sto", knee)
+    measured = passive_trial(knee)
     parameters = parameter_space([{"bundle": b, "property": "reference_strain", "relative": [-0.05, 0.05]}
                                   for b in ("ACLam", "PCLpm", "MCLs")], knee)
     settings = CalibrationSettings(frames=tuple(range(0, measured.n_frames, args.stride)))

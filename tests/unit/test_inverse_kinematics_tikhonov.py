@@ -6,14 +6,19 @@ from kneeflow.ms.inverse_kinematics import solve_ik
 from test_inverse_kinematics import _full, _trajectory, _trial, leg, leg_path  # noqa: F401  (fixtures)
 
 
+def _cost_is_the_marker_objective(result) -> bool:
+    """The reported cost is sum w |x - m|^2 over the markers (no Tikhonov term)."""
+    w = np.array([result.weights[n] for n in result.marker_names])
+    return np.allclose(result.cost, np.nansum(w * result.marker_error ** 2, axis=1), rtol=1e-9, atol=1e-15)
+
+
 def test_tikhonov_zero_is_the_default_and_exact(leg):
     trial = _trial(leg, _full(leg, _trajectory(6)))
     a = solve_ik(leg, trial)
     b = solve_ik(leg, trial, tikhonov=0.0)
     assert np.array_equal(a.q, b.q)
     # the reported cost is the marker objective: sum w |x - m|^2
-    w = np.array([a.weights[n] for n in a.marker_names])
-    assert np.allclose(a.cost, np.nansum(w * a.marker_error ** 2, axis=1), rtol=1e-9, atol=1e-15)
+    assert _cost_is_the_marker_objective(a)
 
 
 def test_tikhonov_small_keeps_fit_and_reports_marker_cost_only(leg):
@@ -24,8 +29,7 @@ def test_tikhonov_small_keeps_fit_and_reports_marker_cost_only(leg):
     # exact synthetic markers: a tiny pull changes neither the pose nor the fit noticeably
     assert res.marker_rms.max() < 1e-5
     assert np.abs(res.q - ref.q).max() < 1e-3
-    w = np.array([res.weights[n] for n in res.marker_names])
-    assert np.allclose(res.cost, np.nansum(w * res.marker_error ** 2, axis=1), rtol=1e-9, atol=1e-15)
+    assert _cost_is_the_marker_objective(res)
 
 
 def test_tikhonov_large_lags_behind_the_motion(leg):

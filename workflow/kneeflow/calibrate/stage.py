@@ -148,7 +148,7 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     the RMS per DOF)."""
     from ..knee.stage import forces_table, kinematics_table, write_pressure_maps
     from .parameters import apply_parameters
-    from .trial import kinematic_error, simulate_trial
+    from .trial import DOFS, kinematic_error, simulate_trial
 
     section = dict(config_section or {})
     knee_path = Path(knee_path)
@@ -164,9 +164,7 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     stride = int(section.get("frame_stride", 1))
     frames = np.arange(0, measured.n_frames, stride)
     result = simulate_trial(knee, measured, loads, EquilibriumSettings(**section.get("equilibrium", {})), frames)
-    dofs = tuple(d for d in section.get("dofs", ("ap", "ie", "vv", "ml", "si"))
-                 if {"ap": "anterior_translation_m", "ie": "internal_rotation_rad", "vv": "adduction_rad",
-                     "ml": "lateral_translation_m", "si": "superior_translation_m"}[d] in measured.tibiofemoral)
+    dofs = tuple(d for d in section.get("dofs", tuple(DOFS)) if DOFS[d][0] in measured.tibiofemoral)
     error = kinematic_error(knee, result, measured, frames, dofs)
     kin = kinematics_table(knee, result)
     for column, v in measured.tibiofemoral.items():

@@ -700,7 +700,7 @@ def _muscles(names, meshes, frames, bodies, rel_tib, bone_query, optimal_flexion
     from ..ms.generic_model import load_generic_spec
     spec = load_generic_spec()
     knee_src = np.asarray(spec["joints"]["knee_r"]["parent_frame"]["location"], dtype=float)
-    F, T, P = frames["femur"], frames["tibia"], frames["patella"]
+    F, T = frames["femur"], frames["tibia"]
     patella = meshes["patella"]
     y = F[:3, 1]
     pole = patella.vertices[np.argmax(patella.vertices @ y)]

@@ -156,10 +156,7 @@ class SingleWrapPaths:
         self.n = len(paths)
         self.paths = paths
         self.records = [wrap_record(osim, p.wraps[0], len(p.points), nm) for p, nm in zip(paths, names)]
-        self.point_bodies = [[pt.body for pt in p.points] for p in paths]
-        self.local = [np.array([_local_point(pt) for pt in p.points]) for p in paths]
-        self.raw = FrozenPaths.from_items([list(zip(b, x)) for b, x in zip(self.point_bodies, self.local)],
-                                          [[False] * (len(b) - 1) for b in self.point_bodies], np.zeros(self.n))
+        self.raw = polyline_paths(paths)
         # candidate segments (path, segment) grouped by surface type
         self.groups: dict[str, dict] = {}
         for i, w in enumerate(self.records):
@@ -227,7 +224,7 @@ class SingleWrapPaths:
                 surface.append(None)
                 lengths[i] = np.nan
                 continue
-            path = list(zip(self.point_bodies[i], self.local[i]))
+            path = list(self.raw.items[i])
             flags = [False] * (len(path) - 1)
             if chosen[i] is not None:
                 _, e, s, wtype = chosen[i]
@@ -243,41 +240,11 @@ class SingleWrapPaths:
         return lengths, items, surface, constant
 
 
-class PolylinePaths:
-    """Lengths of fixed-point, non-wrapping paths from body poses, vectorised over poses and paths."""
-
-    def __init__(self, paths: list[GeometryPath]):
-        self.n = len(paths)
-        counts = [len(p.points) for p in paths]
-        self.max_points = max(counts) if counts else 0
-        bodies = sorted({pt.body for p in paths for pt in p.points})
-        self.bodies = bodies
-        self.local = np.zeros((self.n, self.max_points, 3))
-        self.body_index = np.zeros((self.n, self.max_points), dtype=int)
-        self.valid = np.zeros((self.n, self.max_points - 1 if self.max_points else 0), dtype=bool)
-        for i, p in enumerate(paths):
-            for k, pt in enumerate(p.points):
-                self.local[i, k] = pt.frame_in_body[:3, :3] @ pt.location + pt.frame_in_body[:3, 3]
-                self.body_index[i, k] = bodies.index(pt.body)
-            for k in range(counts[i], self.max_points):          # pad with the last point
-                self.local[i, k] = self.local[i, counts[i] - 1]
-                self.body_index[i, k] = self.body_index[i, counts[i] - 1]
-            self.valid[i, :counts[i] - 1] = True
-
-    def points(self, poses: dict[str, np.ndarray]) -> np.ndarray:
-        """Ground positions (m, n_paths, max_points, 3)."""
-        T = np.stack([poses[b] for b in self.bodies], axis=1)               # (m, n_bodies, 4, 4)
-        Tp = T[:, self.body_index]                                           # (m, n, k, 4, 4)
-        return np.einsum("mnkij,nkj->mnki", Tp[..., :3, :3], self.local) + Tp[..., :3, 3]
-
-    def lengths(self, poses: dict[str, np.ndarray]) -> np.ndarray:
-        """(m, n_paths)."""
-        if self.n == 0:
-            m = next(iter(poses.values())).shape[0]
-            return np.zeros((m, 0))
-        x = self.points(poses)
-        seg = np.linalg.norm(np.diff(x, axis=2), axis=-1)
-        return (seg * self.valid).sum(axis=-1)
+def polyline_paths(paths: list[GeometryPath]) -> FrozenPaths:
+    """Fixed-point, non-wrapping paths as :class:`FrozenPaths` (no surface parts): their exact
+    lengths from body poses, vectorised over poses and paths."""
+    items = [[(pt.body, _local_point(pt)) for pt in p.points] for p in paths]
+    return FrozenPaths.from_items(items, [[False] * (len(p.points) - 1) for p in paths], np.zeros(len(paths)))
 
 
 class KneePathLengths:
@@ -293,7 +260,7 @@ class KneePathLengths:
         self.n = len(paths)
         self.names = list(names)
         self.paths = list(paths)
-        self.polylines = PolylinePaths([paths[i] for i in self.poly])
+        self.polylines = polyline_paths([paths[i] for i in self.poly])
         self.single_wrap = SingleWrapPaths(osim, [paths[i] for i in self.wrap], [names[i] for i in self.wrap]) \
             if self.wrap else None
         self.pathset = PathSet(osim, [paths[i] for i in self.other], [names[i] for i in self.other]) \
@@ -335,11 +302,8 @@ class KneePathLengths:
         surface: list = [None] * self.n
         constant = np.zeros(self.n)
         lengths = np.empty(self.n)
-        if not hasattr(self, "_poly_items"):     # the polylines' items never change
-            self._poly_items = {i: ([(pt.body, _local_point(pt)) for pt in p.points], [False] * (len(p.points) - 1))
-                                for i, p in zip(self.poly, self.paths_of(self.poly))}
-        for i, (its, flags) in self._poly_items.items():
-            items[i], surface[i] = its, flags
+        for k, i in enumerate(self.poly):        # the polylines' items never change
+            items[i], surface[i] = self.polylines.items[k], self.polylines.surface[k]
         if self.poly:
             lengths[self.poly] = self.polylines.lengths({b: T[row:row + 1] for b, T in poses.items()})[0]
         if self.wrap:
@@ -373,9 +337,6 @@ class KneePathLengths:
             carried = np.isnan(lengths)
             lengths[carried] = frozen.lengths({b: T[row:row + 1] for b, T in poses.items()})[0][carried]
         return lengths, frozen
-
-    def paths_of(self, index: list[int]) -> list[GeometryPath]:
-        return [self.paths[i] for i in index]
 
     def freezable(self, secondary: list[str]) -> bool:
         """Whether every path's points are fixed on bodies given the secondary coordinates (no

@@ -1085,14 +1085,7 @@ def _root_coordinates(model: OsimModel, free: Sequence[str]) -> list[int]:
 
 def _root_rotation_coordinates(model: OsimModel, free: Sequence[str]) -> list[int]:
     """Indices (in ``free``) of the free rotational coordinates of the joint to ground."""
-    ground = model.ground.name
-    fidx = {n: k for k, n in enumerate(free)}
-    for jname in model.joint_order:
-        j = model.joints[jname]
-        if ground in (j.parent_body, j.child_body):
-            return [fidx[c] for c in j.coordinates
-                    if c in fidx and model.coordinates[c].motion_type == "rotational"]
-    return []
+    return [k for k in _root_coordinates(model, free) if model.coordinates[free[k]].motion_type == "rotational"]
 
 
 def _canonical_root(model, chain: KinematicChain, free, x, root_rot, lo, hi):
