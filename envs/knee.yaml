@@ -1,4 +1,4 @@
-# Knee-model environment (assembly, equilibrium, EF/FE contact); mirrors pyproject (pins in requirements.lock).
+# Knee-model and calibration environment (assembly, equilibrium, EF/FE contact, design of experiments); mirrors pyproject (pins in requirements.lock).
 channels:
   - conda-forge
 dependencies:
@@ -15,4 +15,5 @@ dependencies:
       - scikit-fem==12.0.2
       - netgen-mesher==6.2.2608
       - manifold3d==3.5.5
+      - scikit-optimize==0.10.2
       - -e ../
