@@ -48,13 +48,15 @@ calibration:                    # knee-extension calibration (subjects with a ca
   batch: 2                      # refinement points asked at a time (= cores)
   seed: 0
   dofs: [ap, ie]                # DOFs in the objective: sum of weight x RMS (mm, deg)
-  weights: {ap: 1.0, ie: 0.5}
-  contact: ef
-  parameters:                   # bundles of the knee calibrated (a TKR knee has no ACL: edit the list);
-                                # bounds; reference_stretch = l_ref / l0 (Ali et al. 2020: 0.85-1.15)
-    - {bundle: ACLam, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
-    - {bundle: ACLpl, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
-    - {bundle: PCLal, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
-    - {bundle: PCLpm, property: reference_stretch, lower: 0.85, upper: 1.15, sd: 0.03}
+  weights: {ap: 1.0, ie: 1.0}
+  contact: ef                   # ef | fe | per pair, e.g. {knee_contact: fe, pf_contact: ef}
+  activation: 0.10              # knee muscles without a tension in the loads (the demo trial's co-activation)
+  gravity: true
+  parameters:                   # the demo's cruciate-retaining TKR: PCL, MCL and LCL reference strains,
+                                # +-0.06 about the atlas (Lenhart et al. 2015) values; a native knee
+                                # adds ACLam/ACLpl (reference_stretch 0.85-1.15, Ali et al. 2020)
+    - {bundle: PCLal, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
+    - {bundle: PCLpm, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
     - {bundle: MCLs, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
+    - {bundle: MCLd, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
     - {bundle: LCL, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}

@@ -65,6 +65,10 @@ def ms_inputs(wildcards):
                                       "static") if key in row}
 
 
+#: the demo's generated knee-extension measurement (rule demo_knee_extension)
+DEMO_KNEE_EXTENSION = "resources/demo/trials/knee_extension_kinematics.csv"
+
+
 def all_targets():
     targets = []
     for sid in RUN_SUBJECTS:
@@ -78,6 +82,8 @@ def all_targets():
         if "calibration_trial" in SUBJECTS[sid]:
             targets += expand("results/{subject}/calibration/{name}", subject=sid,
                               name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "kinematics.csv", "qc.json"])
+            if sid == "demo" and SUBJECTS[sid]["calibration_trial"] == DEMO_KNEE_EXTENSION:
+                targets.append("results/demo/calibration/validation.json")
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
                 targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)

@@ -46,3 +46,49 @@ rule demo_trials:
         "../envs/musculoskeletal.yaml"
     script:
         "../workflow/scripts/demo_trials.py"
+
+
+rule demo_knee_extension:
+    # the demo's measured knee-extension kinematics: its assembled knee with hidden true ligament
+    # properties, finer contact, measurement noise (kneeflow.demo.knee_extension)
+    input:
+        generator=package_files("demo/knee_extension.py"),
+        knee="results/demo/knee/knee.osim",
+        truth_motion="resources/demo/trials/knee_extension_truth.sto",
+    output:
+        measured="resources/demo/trials/knee_extension_kinematics.csv",
+        truth="resources/demo/truth/knee_extension_kinematics.csv",
+        properties="resources/demo/truth/ligament_properties.json",
+    params:
+        demo=config.get("demo", {}),
+    log:
+        "logs/demo/demo_knee_extension.log",
+    benchmark:
+        "benchmarks/results/demo/demo_knee_extension.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/demo_knee_extension.py"
+
+
+rule demo_calibration_validation:
+    # recovery of the hidden truth by the calibration: the only rule that reads the truth
+    input:
+        calibrated="results/demo/calibration/calibrated.yaml",
+        sensitivity="results/demo/calibration/sensitivity.csv",
+        truth="resources/demo/truth/ligament_properties.json",
+    output:
+        report("results/demo/calibration/validation.json", category="Calibration",
+               caption="../workflow/report/calibration_validation.rst"),
+    params:
+        tolerance=0.02,
+    log:
+        "logs/demo/demo_calibration_validation.log",
+    benchmark:
+        "benchmarks/results/demo/demo_calibration_validation.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/demo_calibration_validation.py"

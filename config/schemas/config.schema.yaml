@@ -101,7 +101,19 @@ properties:
         additionalProperties: {type: number, minimum: 0}
       frame_stride: {type: integer, minimum: 1, default: 1}
       max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.25}
-      contact: {enum: [ef, fe], default: ef}
+      contact:
+        description: "ef or fe for every contact pair, or per pair ({knee_contact: fe, pf_contact: ef})"
+        oneOf:
+          - {enum: [ef, fe]}
+          - {type: object, additionalProperties: {enum: [ef, fe, none]}}
+        default: ef
+      fe:
+        type: object
+        description: finite-element contact settings (mesh_size_m, contact_mesh_size_m, order)
+        properties:
+          mesh_size_m: {type: number, exclusiveMinimum: 0, maximum: 0.02}
+          contact_mesh_size_m: {type: number, exclusiveMinimum: 0, maximum: 0.02}
+          order: {enum: [P1, P2]}
       derived_meshes:
         type: object
         additionalProperties:

@@ -36,7 +36,7 @@ class KneeSpec:
     """How to build the knee (picklable, so that worker processes rebuild it once each)."""
 
     path: str
-    contact: str = "ef"
+    contact: str | tuple = "ef"           # one model for all pairs, or ((pair, model), ...)
     geometry_dir: str | None = None
     derived_meshes: tuple = ()            # ((mesh file, offset_of, offset_m), ...)
     fe_settings: tuple = ()               # ((key, value), ...)
@@ -44,7 +44,8 @@ class KneeSpec:
     def build(self):
         from ..knee.model import knee_from_osim
         derived = {m: {"offset_of": src, "offset_m": t} for m, src, t in self.derived_meshes}
-        return knee_from_osim(self.path, contact=self.contact, geometry_dir=self.geometry_dir,
+        contact = dict(self.contact) if isinstance(self.contact, tuple) else self.contact
+        return knee_from_osim(self.path, contact=contact, geometry_dir=self.geometry_dir,
                               derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None)
 
 

@@ -32,7 +32,7 @@ from .trial import TrialLoads, read_muscle_forces
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "batch", "seed", "workers", "dofs", "weights",
                 "frame_stride", "max_failed_fraction", "contact", "derived_meshes", "posture", "activation",
-                "gravity", "equilibrium"}
+                "gravity", "equilibrium", "fe"}
 
 
 def _settings(section: dict) -> CalibrationSettings:
@@ -61,7 +61,10 @@ def _settings(section: dict) -> CalibrationSettings:
 
 def _knee_spec(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
     derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
-    return KneeSpec(str(knee_path), section.get("contact", "ef"), str(geometry_dir) if geometry_dir else None, derived)
+    contact = section.get("contact", "ef")
+    contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
+    fe = tuple(sorted((section.get("fe") or {}).items()))
+    return KneeSpec(str(knee_path), contact, str(geometry_dir) if geometry_dir else None, derived, fe)
 
 
 def _trial_loads(loads_path, section: dict) -> TrialLoads:

@@ -237,7 +237,28 @@ def layer_thickness(meta, mesh: trimesh.Trimesh, folders: list[Path], assumption
     return thickness
 
 
-def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = "ef",
+CONTACT_MODELS = ("ef", "fe", "none")
+
+
+def contact_models(contact, pairs: list[str], source=None) -> dict[str, str]:
+    """The contact model of each pair: ``contact`` is one of :data:`CONTACT_MODELS` for all, or a
+    mapping {pair name: model} with an optional ``default`` entry (e.g. ``{knee_contact: fe,
+    pf_contact: ef}`` where only the tibial insert is a closed solid)."""
+    if isinstance(contact, str):
+        contact = {"default": contact}
+    contact = dict(contact)
+    unknown = sorted(set(contact) - set(pairs) - {"default"})
+    if unknown:
+        raise InputError(source, f"contact: {', '.join(unknown)}", f"contact pairs of the model ({', '.join(pairs)}) "
+                         "or default", "unknown pair")
+    out = {p: str(contact.get(p, contact.get("default", "ef"))) for p in pairs}
+    bad = {p: m for p, m in out.items() if m not in CONTACT_MODELS}
+    if bad:
+        raise InputError(source, "contact", "'ef', 'fe' or 'none' (for all pairs or per pair)", repr(bad))
+    return out
+
+
+def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | dict = "ef",
                    geometry_dir: str | os.PathLike | None = None, muscles: list[str] | None = None,
                    posture: dict[str, float] | None = None, contact_settings: dict | None = None,
                    fe_settings: dict | None = None, derived_meshes: dict | None = None) -> KneeModel:
@@ -247,7 +268,8 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     patellofemoral joint (``pf_<s>``), ``Blankevoort1991Ligament`` strands and, for contact,
     ``Smith2018ArticularContactForce`` pairs of ``Smith2018ContactMesh`` meshes (material and
     thickness from the file). ``contact``: ``"ef"`` (elastic foundation, the file's formulation)
-    or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`), or ``"none"``.
+    or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`), or ``"none"``,
+    for every pair or per pair (:func:`contact_models`).
     ``muscles``: the muscles acting on the knee (default: every muscle with a path point on the
     tibia or patella or a body distal to them). ``derived_meshes``: contact mesh file -> {"offset_of":
     surface file, "offset_m": thickness} for a mesh the model names but the data lack (Lenhart's
@@ -290,9 +312,11 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str = 
     settings = dict(contact_settings or {})
     derived = dict(derived_meshes or {})
     assumptions: list[str] = []
+    pair_models = contact_models(contact, [n for n, f in osim.contact_forces.items() if f.applies_force], path)
     for name, force in osim.contact_forces.items():
-        if not force.applies_force or contact == "none":
+        if not force.applies_force or pair_models[name] == "none":
             continue
+        contact = pair_models[name]
         cast = osim.contact_meshes[force.casting_mesh]
         target = osim.contact_meshes[force.target_mesh]
         cast_mesh = _load_contact_mesh(cast.mesh_file, folders, derived, f"contact mesh {cast.name}", assumptions)

@@ -1,0 +1,14 @@
+"""Rule demo_knee_extension: the demo's measured knee-extension kinematics (thin wrapper of
+kneeflow.demo.knee_extension.generate_knee_extension)."""
+from kneeflow.demo.knee_extension import generate_knee_extension
+from kneeflow.snakemake_support import run_rule
+
+
+def main():
+    demo = snakemake.params.demo
+    out = snakemake.output
+    generate_knee_extension(snakemake.input.knee, snakemake.input.truth_motion, out.measured, out.truth,
+                            out.properties, seed=int(demo.get("seed", 0)))
+
+
+run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)
