@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import functools
 import logging
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
-from .design import Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine
+from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine,
+                     timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
 from .trial import TrialLoads, kinematic_error, model_kinematics, simulate_trial
@@ -52,7 +54,7 @@ class KneeSpec:
 _KNEES: dict = {}
 
 
-def _knee(spec: KneeSpec):
+def cached_knee(spec: KneeSpec):
     if spec not in _KNEES:
         _KNEES[spec] = spec.build()
     return _KNEES[spec]
@@ -74,16 +76,11 @@ class CalibrationSettings:
 
 
 def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
-             settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None,
-             details: bool = False) -> dict:
+             settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None) -> dict:
     """Objective and RMS per DOF of the trial simulated with ``values`` (module level: picklable)."""
-    knee = apply_parameters(_knee(spec), values)
+    knee = apply_parameters(cached_knee(spec), values)
     result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
-    error = kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None)
-    if details:
-        error["_result"] = result
-        error["_knee"] = knee
-    return error
+    return kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None)
 
 
 @dataclass
@@ -106,43 +103,84 @@ def _peaks(knee, result) -> dict:
     return out
 
 
+def trial_outputs(job: tuple, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
+                  settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None) -> dict:
+    """One trial with ``job = (values, removed bundles)``: the error, the peak contact and bundle
+    forces and the model's kinematics (module level and plain data: runs in a worker process)."""
+    values, removed = job
+    knee = apply_parameters(cached_knee(spec), values)
+    if removed:
+        knee = apply_parameters(knee, {f"{b}.stiffness": 0.0 for b in removed})
+    result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
+    return {"error": kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None),
+            "peaks": _peaks(knee, result), "kinematics": model_kinematics(knee, result)}
+
+
+def _log_progress(evaluation: Evaluation, done: int, total: int) -> None:
+    if evaluation.ok:
+        parts = ", ".join(f"{k} {v:.3g}" for k, v in evaluation.result.items() if k != "objective")
+        log.info("%s %d/%d: objective %.4g (%s), %.1f s", evaluation.phase, done, total,
+                 evaluation.result["objective"], parts, evaluation.wall_s)
+    else:
+        log.warning("%s %d/%d failed: %s", evaluation.phase, done, total, (evaluation.error or "")[:300])
+
+
 def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, parameters: list[Parameter],
               settings: CalibrationSettings | None = None, equilibrium: EquilibriumSettings | None = None,
-              progress=None) -> CalibrationResult:
+              progress=_log_progress) -> CalibrationResult:
     settings = settings or CalibrationSettings()
+    knee = cached_knee(spec)       # built before the pool: workers of a fork-started pool (Linux) inherit it
     function = functools.partial(evaluate, spec=spec, measured=measured, loads=loads, settings=settings,
                                  equilibrium=equilibrium)
-    points = latin_hypercube(parameters, settings.design_points, settings.seed)
-    evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress)
-    check_failures(evaluations, settings.max_failed_fraction)
-    if settings.refinement_calls:
-        evaluations += refine(function, parameters, evaluations, settings.refinement_calls, settings.batch,
-                              settings.seed, settings.workers, progress)
+    outputs = functools.partial(trial_outputs, spec=spec, measured=measured, loads=loads, settings=settings,
+                                equilibrium=equilibrium)
+    pool = ProcessPoolExecutor(max_workers=settings.workers) if settings.workers > 1 else None
+    try:
+        points = latin_hypercube(parameters, settings.design_points, settings.seed)
+        evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress, pool)
         check_failures(evaluations, settings.max_failed_fraction)
-    found = best(evaluations)
-    history = list(np.minimum.accumulate([float(e.result["objective"]) if e.ok else np.inf for e in evaluations]))
-    nominal = {p.name: p.nominal for p in parameters}
-    initial = evaluate(nominal, spec, measured, loads, settings, equilibrium, details=True)
-    calibrated = evaluate(found.values, spec, measured, loads, settings, equilibrium, details=True)
+        if settings.refinement_calls:
+            evaluations += refine(function, parameters, evaluations, settings.refinement_calls, settings.batch,
+                                  settings.seed, settings.workers, progress, pool)
+            check_failures(evaluations, settings.max_failed_fraction)
+        found = best(evaluations)
+        # the runs after the search, in the same pool: the initial (nominal) and calibrated models,
+        # +-1 sd of each parameter, and the cruciate-deficient calibration space
+        jobs = {"initial": ({p.name: p.nominal for p in parameters}, ()), "calibrated": (dict(found.values), ())}
+        for p in parameters:
+            for sign in (-1.0, 1.0):
+                values = dict(found.values)
+                values[p.name] = float(np.clip(values[p.name] + sign * p.sd, p.lower, p.upper))
+                jobs[(p.name, sign)] = (values, ())
+        for label, bundles in (("acl_deficient", settings.acl_bundles), ("pcl_deficient", settings.pcl_bundles)):
+            present = tuple(b for b in bundles if b in knee.strands.bundles)
+            if present:
+                jobs[label] = (dict(found.values), present)
+        log.info("calibrated model, sensitivity and calibration space: %d runs", len(jobs))
+        if pool is not None:
+            ran = dict(zip(jobs, pool.map(timed_call, [outputs] * len(jobs), jobs.values())))
+        else:
+            ran = {key: timed_call(outputs, job) for key, job in jobs.items()}
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    for key in ("initial", "calibrated"):
+        if ran[key][1]:
+            raise DesignFailed(f"the {key} model's trial failed: {ran[key][1]}")
+    initial, calibrated = ran["initial"][0], ran["calibrated"][0]
 
     # sensitivity at +-1 sd of each parameter
     rows = []
-    base = {k: v for k, v in calibrated.items() if not k.startswith("_")}
-    base_peaks = _peaks(calibrated["_knee"], calibrated["_result"])
     for p in parameters:
         for sign in (-1.0, 1.0):
-            values = dict(found.values)
-            values[p.name] = float(np.clip(values[p.name] + sign * p.sd, p.lower, p.upper))
-            try:
-                run = evaluate(values, spec, measured, loads, settings, equilibrium, details=True)
-            except Exception as exc:            # reported, not hidden
-                rows.append({"parameter": p.name, "step_sd": sign, "value": values[p.name], "status": "failed",
-                             "message": f"{type(exc).__name__}: {exc}"})
+            (run, error, _), value = ran[(p.name, sign)], jobs[(p.name, sign)][0][p.name]
+            if error:                            # reported, not hidden
+                rows.append({"parameter": p.name, "step_sd": sign, "value": value, "status": "failed",
+                             "message": error})
                 continue
-            row = {"parameter": p.name, "step_sd": sign, "value": values[p.name], "status": "ok", "message": ""}
-            row.update({f"delta_{k}": v - base[k] for k, v in run.items() if not k.startswith("_")})
-            peaks = _peaks(run["_knee"], run["_result"])
-            row.update({f"delta_{k}": peaks[k] - base_peaks[k] for k in peaks})
+            row = {"parameter": p.name, "step_sd": sign, "value": value, "status": "ok", "message": ""}
+            row.update({f"delta_{k}": v - calibrated["error"][k] for k, v in run["error"].items()})
+            row.update({f"delta_{k}": v - calibrated["peaks"][k] for k, v in run["peaks"].items()})
             rows.append(row)
     sensitivity = pd.DataFrame(rows)
 
@@ -151,20 +189,15 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
     table = {"time_s": measured.time_s[frames], "flexion_deg": np.rad2deg(measured.flexion_rad[frames])}
     for column, values in measured.tibiofemoral.items():
         table[f"measured_tf_{column}"] = values[frames]
-    for label, run in (("initial", initial), ("calibrated", calibrated)):
-        for column, values in model_kinematics(run["_knee"], run["_result"]).items():
-            table[f"{label}_tf_{column}"] = values
-    for label, bundles in (("acl_deficient", settings.acl_bundles), ("pcl_deficient", settings.pcl_bundles)):
-        present = [b for b in bundles if b in calibrated["_knee"].strands.bundles]
-        if not present:
+    for label in ("initial", "calibrated", "acl_deficient", "pcl_deficient"):
+        if label not in ran:
             continue
-        knee = apply_parameters(calibrated["_knee"], {f"{b}.stiffness": 0.0 for b in present})
-        try:
-            result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
-        except Exception as exc:
-            log.warning("%s run failed: %s", label, exc)
+        run, error, _ = ran[label]
+        if error:
+            log.warning("%s run failed: %s", label, error)
             continue
-        for column, values in model_kinematics(knee, result).items():
+        for column, values in run["kinematics"].items():
             table[f"{label}_tf_{column}"] = values
-    initial_error = {k: v for k, v in initial.items() if not k.startswith("_")}
-    return CalibrationResult(parameters, evaluations, found, initial_error, sensitivity, pd.DataFrame(table), history)
+    history = list(np.minimum.accumulate([float(e.result["objective"]) if e.ok else np.inf for e in evaluations]))
+    return CalibrationResult(parameters, evaluations, found, dict(initial["error"]), sensitivity,
+                             pd.DataFrame(table), history)

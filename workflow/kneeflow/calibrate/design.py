@@ -17,7 +17,7 @@ time and the status; :func:`doe_table` turns them into ``doe.csv``.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -59,7 +59,8 @@ def latin_hypercube(parameters: list[Parameter], n: int, seed: int = 0, iteratio
                                                                                random_state=seed), float)
 
 
-def _timed(function, values):
+def timed_call(function, values):
+    """``(function(values), None, wall s)``, or ``({}, "Error: message", wall s)`` if it raised."""
     start = time.perf_counter()
     try:
         return function(values), None, time.perf_counter() - start
@@ -68,23 +69,29 @@ def _timed(function, values):
 
 
 def evaluate_points(function: Callable[[dict], dict], parameters: list[Parameter], points: np.ndarray,
-                    phase: str, workers: int = 1, progress: Callable[[Evaluation, int, int], None] | None = None
-                    ) -> list[Evaluation]:
+                    phase: str, workers: int = 1, progress: Callable[[Evaluation, int, int], None] | None = None,
+                    pool: Executor | None = None) -> list[Evaluation]:
     """Evaluate ``function(values) -> {"objective": ..., ...}`` at each point (rows of ``points``),
-    in ``workers`` processes (``function`` must then be picklable: a module-level function or a
-    ``functools.partial`` of one)."""
+    in ``workers`` processes or in ``pool`` (kept across calls, so that each worker process builds
+    its knee once per calibration); ``function`` must then be picklable (a module-level function
+    or a ``functools.partial`` of one)."""
     names = [p.name for p in parameters]
     todo = [dict(zip(names, map(float, row))) for row in np.atleast_2d(points)]
     out: list[Evaluation] = []
-    if workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for values, (result, error, wall) in zip(todo, pool.map(_timed, [function] * len(todo), todo)):
+    if pool is not None or (workers > 1 and len(todo) > 1):
+        owned = pool is None
+        pool = pool or ProcessPoolExecutor(max_workers=workers)
+        try:
+            for values, (result, error, wall) in zip(todo, pool.map(timed_call, [function] * len(todo), todo)):
                 out.append(Evaluation(values, phase, result, error, wall))
                 if progress:
                     progress(out[-1], len(out), len(todo))
+        finally:
+            if owned:
+                pool.shutdown()
     else:
         for values in todo:
-            result, error, wall = _timed(function, values)
+            result, error, wall = timed_call(function, values)
             out.append(Evaluation(values, phase, result, error, wall))
             if progress:
                 progress(out[-1], len(out), len(todo))
@@ -100,7 +107,8 @@ def check_failures(evaluations: list[Evaluation], max_failed_fraction: float) ->
 
 
 def refine(function: Callable[[dict], dict], parameters: list[Parameter], evaluations: list[Evaluation],
-           n_calls: int, batch: int = 2, seed: int = 0, workers: int = 1, progress=None) -> list[Evaluation]:
+           n_calls: int, batch: int = 2, seed: int = 0, workers: int = 1, progress=None,
+           pool: Executor | None = None) -> list[Evaluation]:
     """Bayesian refinement seeded with ``evaluations`` (their failures excluded): GP + EI,
     ``n_calls`` evaluations in batches of ``batch``. Returns the new evaluations."""
     from skopt import Optimizer
@@ -115,7 +123,7 @@ def refine(function: Callable[[dict], dict], parameters: list[Parameter], evalua
     while len(new) < n_calls:
         k = min(batch, n_calls - len(new))
         points = np.asarray(optimizer.ask(n_points=k), float) if k > 1 else np.asarray([optimizer.ask()], float)
-        done = evaluate_points(function, parameters, points, "refinement", workers)
+        done = evaluate_points(function, parameters, points, "refinement", workers, pool=pool)
         for e in done:
             # a failed point is told a poor value (the worst seen) so that it is not asked again
             worst = max([float(x.result["objective"]) for x in good + new if x.ok] or [1e6])

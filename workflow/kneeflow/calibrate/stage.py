@@ -24,7 +24,7 @@ import yaml
 from ..errors import InputError
 from ..knee.equilibrium import EquilibriumSettings
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
-from .calibrate import CalibrationSettings, KneeSpec, calibrate
+from .calibrate import CalibrationSettings, KneeSpec, cached_knee, calibrate
 from .design import DesignFailed, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
@@ -86,7 +86,7 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
     spec = _knee_spec(knee_path, section, geometry_dir)
     t0 = time.perf_counter()
-    knee = spec.build()
+    knee = cached_knee(spec)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)
