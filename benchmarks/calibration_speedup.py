@@ -17,6 +17,25 @@ from pathlib import Path
 from lenhart_setup import REPO, available, lenhart_spec, passive_trial
 
 
+def design_speedup(function, parameters, points) -> dict:
+    """Wall time of evaluating ``points`` on 2 and on 1 worker processes, the speed-up, and
+    whether both give the same objectives."""
+    from kneeflow.calibrate import calibrate as calibrate_module
+    from kneeflow.calibrate.design import evaluate_points
+
+    wall, objectives = {}, {}
+    for workers in (2, 1):
+        calibrate_module._KNEES.clear()          # every process builds its knee once, inside the timing
+        start = time.perf_counter()
+        done = evaluate_points(function, parameters, points, "design", workers)
+        wall[str(workers)] = time.perf_counter() - start
+        objectives[workers] = [e.result.get("objective") for e in done]
+    return {"wall_s": wall, "speedup_2_over_1": wall["1"] / wall["2"],
+            "same_objectives": objectives[1] == objectives[2],      # the result does not depend on the pool
+            "failed": sum(o is None for o in objectives[2]),
+            "note": "each process builds the knee once, inside the timings (2 workers: two builds in parallel)"}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=8)
@@ -27,7 +46,7 @@ def main(argv=None) -> int:
         return 0
     warnings.simplefilter("ignore")
     from kneeflow.calibrate.calibrate import CalibrationSettings, evaluate
-    from kneeflow.calibrate.design import evaluate_points, latin_hypercube
+    from kneeflow.calibrate.design import latin_hypercube
     from kneeflow.calibrate.parameters import parameter_space
     from kneeflow.calibrate.trial import TrialLoads
 
@@ -39,19 +58,8 @@ def main(argv=None) -> int:
     settings = CalibrationSettings(frames=tuple(range(0, measured.n_frames, args.stride)))
     function = functools.partial(evaluate, spec=spec, measured=measured, loads=TrialLoads(gravity=False),
                                  settings=settings)
-    points = latin_hypercube(parameters, args.points, seed=0)
-    figures = {"points": args.points, "frames_per_evaluation": len(settings.frames), "wall_s": {}}
-    objectives = {}
-    from kneeflow.calibrate import calibrate as calibrate_module
-    for workers in (2, 1):
-        calibrate_module._KNEES.clear()          # every process builds its knee once, inside the timing
-        start = time.perf_counter()
-        done = evaluate_points(function, parameters, points, "design", workers)
-        figures["wall_s"][str(workers)] = time.perf_counter() - start
-        objectives[workers] = [e.result.get("objective") for e in done]
-    figures["speedup_2_over_1"] = figures["wall_s"]["1"] / figures["wall_s"]["2"]
-    figures["same_objectives"] = objectives[1] == objectives[2]      # the result does not depend on the pool
-    figures["note"] = "each process builds the knee once, inside the timings (2 workers: two builds in parallel)"
+    figures = {"points": args.points, "frames_per_evaluation": len(settings.frames),
+               **design_speedup(function, parameters, latin_hypercube(parameters, args.points, seed=0))}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(figures, indent=2) + "\n")

@@ -22,9 +22,48 @@ def calibration_loads(wildcards):
     return loads
 
 
+def design_chunk_count():
+    """Design jobs: ceil(design_points / points_per_job) (config ``calibration:``)."""
+    section = config.get("calibration", {})
+    points, per_job = int(section.get("design_points", 64)), int(section.get("points_per_job", 8))
+    return -(-points // per_job)
+
+
+def design_chunk_files(wildcards):
+    return expand("results/{subject}/calibration/design/chunk_{chunk}.csv", subject=wildcards.subject,
+                  chunk=range(design_chunk_count()))
+
+
+rule calibration_design:
+    # one job per chunk of the maximin design (independent: --cores N runs N at once, a cluster
+    # executor fans them out); every job makes the same seeded design and evaluates its share
+    input:
+        unpack(calibration_inputs),
+    output:
+        "results/{subject}/calibration/design/chunk_{chunk}.csv",
+    wildcard_constraints:
+        chunk=r"\d+",
+    params:
+        loads=calibration_loads,
+        # what the design depends on (a change of the refinement's settings reruns calibrate only)
+        section=lambda wc: {k: v for k, v in config.get("calibration", {}).items()
+                            if k not in ("refinement_calls", "batch")},
+        chunks=lambda wc: design_chunk_count(),
+    log:
+        "logs/{subject}/calibration_design_{chunk}.log",
+    benchmark:
+        "benchmarks/results/{subject}/calibration_design_{chunk}.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/calibration_design.py"
+
+
 rule calibrate:
     input:
         unpack(calibration_inputs),
+        design=design_chunk_files,
     output:
         doe="results/{subject}/calibration/doe.csv",
         calibrated="results/{subject}/calibration/calibrated.yaml",

@@ -50,4 +50,4 @@ def test_calibration_rule_and_rerun_on_a_bound_change(repo, dm_dir, tmp_path):
     text = edited.stdout + edited.stderr
     stats = text.split("Job stats:")[1].split("total")[0]
     jobs = {line.split()[0] for line in stats.splitlines()[3:] if line.strip()}
-    assert jobs == {"calibrate", "all"}, text[-2000:]
+    assert jobs == {"calibration_design", "calibrate", "all"}, text[-2000:]

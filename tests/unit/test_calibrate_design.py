@@ -62,8 +62,36 @@ def test_failed_points_are_recorded_and_too_many_stop_the_design():
     ({"max_failed_fraction": 1.5}, r"calibration\.max_failed_fraction"),
 ])
 def test_calibration_settings_are_checked(section, message):
-    from kneeflow.calibrate.stage import _settings
+    from kneeflow.calibrate.stage import settings_from_config
     from kneeflow.errors import InputError
 
     with pytest.raises(InputError, match=message):
-        _settings(section)
+        settings_from_config(section)
+
+
+def test_design_chunks_round_trip_in_design_order_and_reject_stale_tables(tmp_path):
+    """The workflow's design jobs: each evaluates every chunks-th point; the calibrate job reads
+    them back in design order, and a table from other bounds is refused."""
+    from kneeflow.calibrate.calibrate import CalibrationSettings
+    from kneeflow.calibrate.stage import read_design_chunks
+    from kneeflow.errors import InputError
+
+    settings = CalibrationSettings(design_points=7, seed=2)
+    points = latin_hypercube(PARAMS, 7, seed=2)
+    fail = functools.partial(bowl, fail_above=4500.0)
+    paths = []
+    for chunk in range(3):
+        table = doe_table(evaluate_points(fail, PARAMS, points[chunk::3], "design"))
+        table["evaluation"] = chunk + 3 * np.arange(len(table))
+        paths.append(tmp_path / f"chunk_{chunk}.csv")
+        table.to_csv(paths[-1], index=False, float_format="%.17g")
+    evaluations = read_design_chunks(paths, PARAMS, settings)
+    direct = evaluate_points(fail, PARAMS, points, "design")
+    assert [e.values for e in evaluations] == [e.values for e in direct]
+    assert [e.ok for e in evaluations] == [e.ok for e in direct] and not all(e.ok for e in direct)
+    assert [e.result.get("objective") for e in evaluations] == [e.result.get("objective") for e in direct]
+    assert all("did not converge" in e.error for e in evaluations if not e.ok)
+    with pytest.raises(InputError, match="stale"):
+        read_design_chunks(paths, PARAMS, CalibrationSettings(design_points=7, seed=3))
+    with pytest.raises(InputError, match="design points"):
+        read_design_chunks(paths[:2], PARAMS, settings)

@@ -1,5 +1,6 @@
 """Rule calibrate: knee-extension calibration of ligament properties (thin wrapper of
-kneeflow.calibrate.stage). The rule's threads are the design's worker processes, each
+kneeflow.calibrate.stage): the refinement, sensitivity and calibration space after the
+design jobs (rule calibration_design). The rule's threads are the design's worker processes, each
 single-threaded (BLAS too), so --cores N keeps N cores busy without oversubscription."""
 import os
 
@@ -10,15 +11,13 @@ from kneeflow.snakemake_support import run_rule
 def main():
     for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[variable] = "1"
-    try:
-        from threadpoolctl import threadpool_limits
-        threadpool_limits(1)
-    except ImportError:
-        pass
-    section = dict(snakemake.params.section)
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(1)
+    section = {k: v for k, v in dict(snakemake.params.section).items() if k != "points_per_job"}
     section["workers"] = int(snakemake.threads)
+    # the design was evaluated by the calibration_design jobs; refinement and the rest run here
     run_calibration(snakemake.input.knee, snakemake.input.trial, snakemake.params.loads, snakemake.params.out,
-                    section)
+                    section, design_chunks=list(snakemake.input.design))
 
 
 run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)

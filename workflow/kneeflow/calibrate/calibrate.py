@@ -116,6 +116,24 @@ def trial_outputs(job: tuple, spec: KneeSpec, measured: MeasuredKinematics, load
             "peaks": _peaks(knee, result), "kinematics": model_kinematics(knee, result)}
 
 
+def design_chunk(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, parameters: list[Parameter],
+                 settings: CalibrationSettings, chunk: int, chunks: int,
+                 equilibrium: EquilibriumSettings | None = None, progress=None) -> list[Evaluation]:
+    """Design points ``chunk`` of ``chunks`` (every chunks-th point from ``chunk``: the same maximin
+    design, seeded, split so that independent jobs can evaluate it), in this process."""
+    if not 0 <= chunk < chunks:
+        raise ValueError(f"chunk {chunk} not in 0..{chunks - 1}")
+    points = latin_hypercube(parameters, settings.design_points, settings.seed)[chunk::chunks]
+    function = functools.partial(evaluate, spec=spec, measured=measured, loads=loads, settings=settings,
+                                 equilibrium=equilibrium)
+    return evaluate_points(function, parameters, points, "design", 1, progress or _log_progress)
+
+
+def _quiet_frames() -> None:
+    """Worker processes: per-frame equilibrium messages off (the main process logs each evaluation)."""
+    logging.getLogger("kneeflow.knee").setLevel(logging.WARNING)
+
+
 def _log_progress(evaluation: Evaluation, done: int, total: int) -> None:
     if evaluation.ok:
         parts = ", ".join(f"{k} {v:.3g}" for k, v in evaluation.result.items() if k != "objective")
@@ -127,17 +145,23 @@ def _log_progress(evaluation: Evaluation, done: int, total: int) -> None:
 
 def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, parameters: list[Parameter],
               settings: CalibrationSettings | None = None, equilibrium: EquilibriumSettings | None = None,
-              progress=_log_progress) -> CalibrationResult:
+              progress=_log_progress, design: list[Evaluation] | None = None) -> CalibrationResult:
+    """The whole calibration (module docstring). ``design``: the design's evaluations when they
+    were run elsewhere (the workflow's design jobs, :func:`design_chunk`), else evaluated here."""
     settings = settings or CalibrationSettings()
     knee = cached_knee(spec)       # built before the pool: workers of a fork-started pool (Linux) inherit it
     function = functools.partial(evaluate, spec=spec, measured=measured, loads=loads, settings=settings,
                                  equilibrium=equilibrium)
     outputs = functools.partial(trial_outputs, spec=spec, measured=measured, loads=loads, settings=settings,
                                 equilibrium=equilibrium)
-    pool = ProcessPoolExecutor(max_workers=settings.workers) if settings.workers > 1 else None
+    pool = (ProcessPoolExecutor(max_workers=settings.workers, initializer=_quiet_frames)
+            if settings.workers > 1 else None)
     try:
-        points = latin_hypercube(parameters, settings.design_points, settings.seed)
-        evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress, pool)
+        if design is None:
+            points = latin_hypercube(parameters, settings.design_points, settings.seed)
+            evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress, pool)
+        else:
+            evaluations = list(design)
         check_failures(evaluations, settings.max_failed_fraction)
         if settings.refinement_calls:
             evaluations += refine(function, parameters, evaluations, settings.refinement_calls, settings.batch,

@@ -16,16 +16,18 @@ from __future__ import annotations
 
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import yaml
 
 from ..errors import InputError
 from ..knee.equilibrium import EquilibriumSettings
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
-from .calibrate import CalibrationSettings, KneeSpec, cached_knee, calibrate
-from .design import DesignFailed, doe_table
+from .calibrate import CalibrationSettings, KneeSpec, cached_knee, calibrate, design_chunk
+from .design import DesignFailed, Evaluation, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
 from .trial import TrialLoads, read_muscle_forces
@@ -35,7 +37,8 @@ SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "batch", "see
                 "gravity", "equilibrium", "fe"}
 
 
-def _settings(section: dict) -> CalibrationSettings:
+def settings_from_config(section: dict) -> CalibrationSettings:
+    """The search settings of a ``calibration:`` config section (checked: unknown keys, ranges)."""
     unknown = sorted(set(section) - SECTION_KEYS)
     if unknown:
         raise InputError(None, f"calibration config: {', '.join(unknown)}", f"only {', '.join(sorted(SECTION_KEYS))}")
@@ -59,7 +62,8 @@ def _settings(section: dict) -> CalibrationSettings:
     return CalibrationSettings(**kwargs)
 
 
-def _knee_spec(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
+def knee_spec_from_config(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
+    """How to build the knee: contact model(s), FE settings, derived meshes of the section."""
     derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
     contact = section.get("contact", "ef")
     contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
@@ -67,7 +71,7 @@ def _knee_spec(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
     return KneeSpec(str(knee_path), contact, str(geometry_dir) if geometry_dir else None, derived, fe)
 
 
-def _trial_loads(loads_path, section: dict) -> TrialLoads:
+def trial_loads_from_config(loads_path, section: dict) -> TrialLoads:
     """The trial's loads: a muscle_forces.csv, or 'none' (muscles at ``activation``)."""
     kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
               "posture": dict(section.get("posture") or {})}
@@ -76,30 +80,102 @@ def _trial_loads(loads_path, section: dict) -> TrialLoads:
     return read_muscle_forces(loads_path, **kwargs)
 
 
-def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
-                    geometry_dir=None) -> dict:
-    """Calibrate the knee at ``knee_path`` (.osim) to the trial; write the files into ``out_dir``."""
-    section = dict(config_section or {})
-    settings = _settings(section)
-    knee_path, out_dir = Path(knee_path), Path(out_dir)
+@dataclass
+class CalibrationProblem:
+    """Everything a calibration run needs, read and checked from the files and the config."""
+
+    spec: KneeSpec
+    knee: object
+    measured: object
+    loads: TrialLoads
+    parameters: list
+    settings: CalibrationSettings
+    equilibrium: EquilibriumSettings
+    warnings: list
+
+
+def calibration_problem(knee_path, trial_path, loads_path, section: dict, geometry_dir=None) -> CalibrationProblem:
+    """Read the knee, the measured trial and the loads; check the config section."""
+    settings = settings_from_config(section)
+    knee_path = Path(knee_path)
     if not knee_path.is_file():
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
-    spec = _knee_spec(knee_path, section, geometry_dir)
-    t0 = time.perf_counter()
+    spec = knee_spec_from_config(knee_path, section, geometry_dir)
     knee = cached_knee(spec)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)
     read_warnings = [str(w.message) for w in caught] + list(measured.warnings)
-    loads = _trial_loads(loads_path, section)
+    loads = trial_loads_from_config(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     if stride < 1:
         raise InputError(None, "calibration.frame_stride", "an integer >= 1", stride)
     settings.frames = tuple(range(0, measured.n_frames, stride))
     parameters = parameter_space(section.get("parameters") or [], knee)
     equilibrium = EquilibriumSettings(**section.get("equilibrium", {}))
+    return CalibrationProblem(spec, knee, measured, loads, parameters, settings, equilibrium, read_warnings)
+
+
+def run_design_chunk(knee_path, trial_path, loads_path, out_csv, chunk: int, chunks: int,
+                     config_section: dict | None = None, geometry_dir=None) -> pd.DataFrame:
+    """Evaluate design chunk ``chunk`` of ``chunks`` (:func:`~kneeflow.calibrate.calibrate.design_chunk`)
+    and write its ``doe.csv`` rows (``evaluation``: the point's index in the whole design)."""
+    problem = calibration_problem(knee_path, trial_path, loads_path, dict(config_section or {}), geometry_dir)
+    done = design_chunk(problem.spec, problem.measured, problem.loads, problem.parameters, problem.settings,
+                        chunk, chunks, problem.equilibrium)
+    table = doe_table(done)
+    table["evaluation"] = chunk + chunks * np.arange(len(table))
+    out_csv = Path(out_csv)
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    partial = out_csv.with_name(f".{out_csv.name}.partial")
+    table.to_csv(partial, index=False, float_format="%.17g")
+    partial.replace(out_csv)
+    return table
+
+
+def read_design_chunks(paths, parameters, settings: CalibrationSettings) -> list[Evaluation]:
+    """The design's evaluations from the chunk tables, in design order; every point checked
+    against the design these settings make (a table from other bounds or seed is an error)."""
+    from .design import latin_hypercube
+
+    frames = []
+    for path in paths:
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(path, "design chunk", "a design chunk table (rule calibration_design)", "no such file")
+        frames.append(pd.read_csv(path, keep_default_na=False, na_values=[""]))
+    table = pd.concat(frames, ignore_index=True).sort_values("evaluation")
+    names = [p.name for p in parameters]
+    points = latin_hypercube(parameters, settings.design_points, settings.seed)
+    if sorted(table["evaluation"]) != list(range(settings.design_points)) or not set(names) <= set(table.columns):
+        raise InputError(paths[0], "design chunks", f"the {settings.design_points} design points of parameters "
+                         f"{', '.join(names)}", f"{len(table)} rows, columns {', '.join(table.columns[:8])}")
+    if not np.allclose(table[names].to_numpy(float), points[table["evaluation"].to_numpy(int)], rtol=1e-12, atol=0):
+        raise InputError(paths[0], "design chunks", "points of the design the current bounds and seed make",
+                         "other points (stale tables)")
+    out = []
+    for _, row in table.iterrows():
+        ok = row["status"] == "ok"
+        result = ({k: float(row[k]) for k in table.columns if k == "objective" or "_rms_" in k} if ok else {})
+        out.append(Evaluation({n: float(row[n]) for n in names}, "design", result,
+                              None if ok else str(row["message"]), float(row["wall_s"])))
+    return out
+
+
+def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
+                    geometry_dir=None, design_chunks=None) -> dict:
+    """Calibrate the knee at ``knee_path`` (.osim) to the trial; write the files into ``out_dir``.
+    ``design_chunks``: the design's evaluations as chunk tables (:func:`run_design_chunk`), else
+    the design is evaluated here."""
+    section = dict(config_section or {})
+    knee_path, out_dir = Path(knee_path), Path(out_dir)
+    t0 = time.perf_counter()
+    problem = calibration_problem(knee_path, trial_path, loads_path, section, geometry_dir)
+    settings, parameters, loads, read_warnings = problem.settings, problem.parameters, problem.loads, problem.warnings
+    design = read_design_chunks(design_chunks, parameters, settings) if design_chunks else None
     try:
-        result = calibrate(spec, measured, loads, parameters, settings, equilibrium)
+        result = calibrate(problem.spec, problem.measured, loads, parameters, settings, problem.equilibrium,
+                           design=design)
     except DesignFailed as exc:
         raise InputError(trial_path, "calibration", "design points whose simulations converge", str(exc)) from None
     wall = time.perf_counter() - t0
@@ -120,6 +196,8 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
           "evaluations": len(result.evaluations), "failed": int((doe["status"] == "failed").sum()),
           "history_best_objective": result.history, "wall_s": wall,
           "frames": list(settings.frames), "warnings": read_warnings,
+          "design_from_jobs": bool(design_chunks),
+          "design_wall_s_sum": float(sum(e.wall_s for e in result.evaluations if e.phase == "design")),
           "settings": to_jsonable({k: getattr(settings, k) for k in settings.__dataclass_fields__}),
           "provenance": calibrated["provenance"]}
     with staged_directory(out_dir) as tmp:
@@ -157,13 +235,13 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     knee_path = Path(knee_path)
     if not knee_path.is_file():
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
-    knee = _knee_spec(knee_path, section, geometry_dir).build()
+    knee = knee_spec_from_config(knee_path, section, geometry_dir).build()
     values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
     knee = apply_parameters(knee, values)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)
-    loads = _trial_loads(loads_path, section)
+    loads = trial_loads_from_config(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     frames = np.arange(0, measured.n_frames, stride)
     result = simulate_trial(knee, measured, loads, EquilibriumSettings(**section.get("equilibrium", {})), frames)

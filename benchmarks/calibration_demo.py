@@ -1,0 +1,86 @@
+"""Benchmark: the demo subject's calibration at the default settings (64-point maximin design +
+30 Bayesian evaluations, 2 worker processes), its recovery of the hidden true properties, and the
+2-core speed-up of a design. Writes ``benchmarks/results/calibration_demo.json``.
+
+Targets (issue 5): 64 + 30 evaluations in <= 5 min wall on 2 cores; speed-up >= 1.7; calibrated
+RMS <= 1.2 x the noise for AP and IE; identifiable reference strains within 0.02 of the truth.
+
+Needs the demo's assembled knee and measured trial (``make run`` makes them):
+``results/demo/knee/knee.osim``, ``resources/demo/trials/knee_extension_kinematics.csv``,
+``resources/demo/truth/ligament_properties.json``.
+
+Usage: ``.venv/bin/python benchmarks/calibration_demo.py [--speedup-points 16] [--skip-calibration]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+import warnings
+from pathlib import Path
+
+import yaml
+from calibration_speedup import design_speedup
+
+REPO = Path(__file__).resolve().parents[1]
+KNEE = REPO / "results" / "demo" / "knee" / "knee.osim"
+TRIAL = REPO / "resources" / "demo" / "trials" / "knee_extension_kinematics.csv"
+TRUTH = REPO / "resources" / "demo" / "truth" / "ligament_properties.json"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speedup-points", type=int, default=16)
+    parser.add_argument("--skip-calibration", action="store_true", help="only the speed-up")
+    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_demo.json"))
+    args = parser.parse_args(argv)
+    missing = [str(p) for p in (KNEE, TRIAL, TRUTH) if not p.is_file()]
+    if missing:
+        print(f"calibration_demo: skipped, missing {', '.join(missing)} (run `make run` first)")
+        return 0
+    warnings.simplefilter("ignore")
+    from kneeflow.calibrate.calibrate import evaluate
+    from kneeflow.calibrate.design import latin_hypercube
+    from kneeflow.calibrate.measured import read_measured_kinematics
+    from kneeflow.calibrate.parameters import parameter_space
+    from kneeflow.calibrate.recovery import write_recovery
+    from kneeflow.calibrate.stage import knee_spec_from_config, run_calibration, settings_from_config, trial_loads_from_config
+
+    section = dict(yaml.safe_load((REPO / "config" / "config.yaml").read_text())["calibration"])
+    section["workers"] = 2
+    figures = {"settings": {k: section.get(k) for k in ("design_points", "refinement_calls", "batch", "contact",
+                                                        "activation", "dofs", "weights")}}
+    if not args.skip_calibration:
+        out = REPO / "benchmarks" / "results" / "calibration_demo"
+        start = time.perf_counter()
+        qc = run_calibration(KNEE, TRIAL, None, out, section)
+        figures["calibration_wall_s"] = time.perf_counter() - start
+        figures["calibration_target_wall_s"] = 300.0
+        figures["evaluations"] = qc["evaluations"]
+        figures["failed"] = qc["failed"]
+        figures["initial"] = qc["initial"]
+        figures["best_objective"] = qc["best_objective"]
+        recovery = write_recovery(out / "calibrated.yaml", out / "sensitivity.csv", TRUTH, out / "validation.json")
+        figures["recovery"] = {k: v for k, v in recovery.items() if k != "provenance"}
+    spec = knee_spec_from_config(KNEE, section, None)
+    knee = spec.build()
+    measured = read_measured_kinematics(TRIAL, knee)
+    settings = settings_from_config(section)
+    parameters = parameter_space(section["parameters"], knee)
+    function = functools.partial(evaluate, spec=spec, measured=measured, loads=trial_loads_from_config(None, section),
+                                 settings=settings)
+    figures["speedup"] = {"points": args.speedup_points,
+                          **design_speedup(function, parameters,
+                                           latin_hypercube(parameters, args.speedup_points, seed=1))}
+    figures["speedup_target"] = 1.7
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(figures, indent=2, default=float) + "\n")
+    print(json.dumps(figures, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,54 @@
+"""The demo's knee-extension measurement (kneeflow.demo.knee_extension) on the demo's assembled knee."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+KNEE = ROOT / "results" / "demo" / "knee" / "knee.osim"
+MOTION = ROOT / "resources" / "demo" / "trials" / "knee_extension_truth.sto"
+
+pytestmark = pytest.mark.skipif(not KNEE.is_file() or not MOTION.is_file(),
+                                reason="results/demo/knee/knee.osim or the demo trials absent: run `make run` first")
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    from kneeflow.demo.knee_extension import generate_knee_extension
+    out = tmp_path_factory.mktemp("knee_extension")
+    summary = generate_knee_extension(KNEE, MOTION, out / "measured.csv", out / "truth.csv", out / "truth.json",
+                                      step_deg=10.0)
+    return out, summary
+
+
+def test_truth_differs_from_the_defaults_and_stays_hidden_in_its_own_file(generated):
+    from kneeflow.demo.knee_extension import TRUE_REFERENCE_STRAIN_SHIFT
+    out, summary = generated
+    truth = json.loads((out / "truth.json").read_text())
+    assert truth["reference_strain_shift_from_atlas"] == TRUE_REFERENCE_STRAIN_SHIFT
+    assert all(abs(s) >= 0.02 for s in TRUE_REFERENCE_STRAIN_SHIFT.values())
+    measured = pd.read_csv(out / "measured.csv")
+    assert not any("strain" in c or "stiff" in c for c in measured.columns)   # the measurement holds kinematics only
+
+
+def test_measurement_is_the_truth_plus_the_stated_noise(generated):
+    out, summary = generated
+    measured, truth = pd.read_csv(out / "measured.csv"), pd.read_csv(out / "truth.csv")
+    np.testing.assert_allclose(measured["tf_flexion_deg"], np.arange(0, 91, 10), atol=1e-6)
+    np.testing.assert_allclose(measured["tf_flexion_deg"], truth["tf_flexion_deg"])
+    noise = np.concatenate([(measured[c] - truth[c]).to_numpy() for c in measured.columns
+                            if c.endswith(("_mm", "_deg")) and c != "tf_flexion_deg"])
+    assert len(noise) == 50
+    assert 0.2 < noise.std() < 0.4 and abs(noise.mean()) < 0.12            # 0.3 mm / 0.3 deg, 50 samples
+    assert summary["trial"]["noise"] == {"translation_mm": 0.3, "rotation_deg": 0.3, "seed": 0,
+                                         "distribution": "independent Gaussian per frame and coordinate"}
+
+
+def test_the_measurement_reads_as_a_calibration_trial(generated):
+    from kneeflow.calibrate.measured import read_measured_kinematics
+    out, _ = generated
+    measured = read_measured_kinematics(out / "measured.csv")
+    assert measured.n_frames == 10 and "anterior_translation_m" in measured.tibiofemoral
+    assert np.all(np.abs(measured.tibiofemoral["anterior_translation_m"]) < 0.05)       # metres, not mm
