@@ -1,9 +1,9 @@
 """End to end: `snakemake --cores 2` on the default config (demo subject) in a fresh folder.
 
-Checks the issue's acceptance on the demo: surfaces within 0.2 mm mean / 0.6 mm p95 of the
+Checks the acceptance on the demo: surfaces within 0.2 mm mean / 0.6 mm p95 of the
 truth, implants within 0.5 mm / 0.5 deg (automatic and from 5 mm / 5 deg perturbed starts);
 that a second run has nothing to do, and that editing one segmentation value reruns the
-segmentation only.
+segmentation only; the demo calibration recovers its hidden truth (issue 5).
 """
 import json
 import subprocess
@@ -124,3 +124,17 @@ def test_demo_scaling_recovers_the_subject_size(workdir):
     expected = truth["height_m"] / 1.75   # the generator scales the template uniformly by height
     for body in ("femur_r", "tibia_r", "pelvis"):
         assert abs(factors[body][1] / expected - 1.0) <= 0.02, (body, factors[body], expected)
+
+
+def test_demo_calibration_recovers_the_hidden_truth(workdir):
+    """Issue 5 on the demo, in the default run: the calibrated AP and IE RMS within 1.2 x the
+    measurement noise, and every reference strain the sensitivity shows identifiable within 0.02
+    of the hidden truth (the others reported as not identifiable)."""
+    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
+    assert validation["fit_within_limit"], validation["fit"]
+    assert validation["identifiable"], validation["parameters"]
+    assert validation["identifiable_recovered"], {k: validation["parameters"][k] for k in validation["identifiable"]}
+    assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
+    doe = (workdir / "results" / "demo" / "calibration" / "doe.csv").read_text().splitlines()
+    assert len(doe) == 1 + 64 + 30
+    assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8

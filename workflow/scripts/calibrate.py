@@ -13,7 +13,7 @@ def main():
         os.environ[variable] = "1"
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
-    section = {k: v for k, v in dict(snakemake.params.section).items() if k != "points_per_job"}
+    section = dict(snakemake.params.section)
     section["workers"] = int(snakemake.threads)
     # the design was evaluated by the calibration_design jobs; refinement and the rest run here
     run_calibration(snakemake.input.knee, snakemake.input.trial, snakemake.params.loads, snakemake.params.out,

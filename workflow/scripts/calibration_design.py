@@ -11,7 +11,7 @@ def main():
         os.environ[variable] = "1"
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
-    section = {k: v for k, v in dict(snakemake.params.section).items() if k != "points_per_job"}
+    section = dict(snakemake.params.section)
     run_design_chunk(snakemake.input.knee, snakemake.input.trial, snakemake.params.loads, snakemake.output[0],
                      int(snakemake.wildcards.chunk), int(snakemake.params.chunks), section)
 

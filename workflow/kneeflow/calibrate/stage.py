@@ -34,7 +34,8 @@ from .trial import TrialLoads, read_muscle_forces
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "batch", "seed", "workers", "dofs", "weights",
                 "frame_stride", "max_failed_fraction", "contact", "derived_meshes", "posture", "activation",
-                "gravity", "equilibrium", "fe"}
+                "gravity", "equilibrium", "fe",
+                "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
 
 def settings_from_config(section: dict) -> CalibrationSettings:
