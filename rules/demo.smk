@@ -33,6 +33,8 @@ rule demo_trials:
         trials=expand("resources/demo/trials/{name}",
                       name=["static.trc", "knee_extension.trc", "lunge.trc", "lunge_grf.mot",
                             "lunge_external_loads.xml"]),
+        # the knee-extension motion's true coordinates (rule demo_knee_extension reads its flexion)
+        knee_extension_truth="resources/demo/trials/knee_extension_truth.sto",
     params:
         demo=config.get("demo", {}),
         mass_kg=SUBJECTS["demo"]["mass_kg"] if "demo" in SUBJECTS else 75.0,

@@ -414,6 +414,53 @@ def _contact_virtual_work(X0: np.ndarray, A: np.ndarray, result):
     return np.einsum("iab,ab->i", A[:, :3, :], M), M
 
 
+def flexion_generalized_force(knee: KneeModel, flexion_rad: float, q: np.ndarray, loads: KneeLoads,
+                               settings: EquilibriumSettings | None = None) -> float:
+    """The generalized force (N m) on knee flexion at the pose (``flexion_rad``, secondary ``q``)
+    under ``loads``: ligaments, muscles, contact, gravity, the tibial wrench and ``generalized_n``
+    of the flexion coordinate, by virtual work along flexion (exact paths, central differences of
+    step ``settings.step``). Positive: the loads flex the knee. At a secondary equilibrium this is
+    the net flexion moment a forward-dynamics flexion integrates (stage 4)."""
+    settings = settings or EquilibriumSettings()
+    h = float(settings.step)
+    ev = _Evaluator(knee, flexion_rad, loads, settings)
+    q = np.asarray(q, float)
+    rows = np.repeat(q[None], 3, axis=0)
+    flexions = float(flexion_rad) + np.array([0.0, h, -h])
+    values = {c: rows[:, j] for j, c in enumerate(knee.secondary)}
+    values[knee.flexion] = flexions
+    poses = knee.fast_poses(values, 3)
+    needs_q = knee.fast_ligaments.needs_full_coordinates or knee.fast_muscles.needs_full_coordinates
+    Q = knee.coordinate_matrix(flexions, rows) if needs_q else None
+    L = knee.fast_ligaments.lengths(poses, Q)
+    Lm = knee.fast_muscles.lengths(poses, Q)
+    force = -float((L[1] - L[2]) / (2 * h) @ knee.strands.forces(L[0]))
+    force -= float((Lm[1] - Lm[2]) / (2 * h) @ ev.muscle_forces(Lm[0]))
+    for pair in knee.contacts:
+        Xc = poses[pair.casting_body] @ pair.casting_in_body
+        Xt = poses[pair.target_body] @ pair.target_in_body
+        X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)
+        result = pair.model.evaluate(X[0])
+        Qc, _ = _contact_virtual_work(X[0], ((X[1] - X[2]) / (2 * h))[None], result)
+        force += float(Qc[0])
+    if loads.gravity and ev.masses:
+        for b, mass in ev.masses.items():
+            com = knee.osim.bodies[b].mass_center
+            c = np.einsum("nij,j->ni", poses[b][:, :3, :3], com) + poses[b][:, :3, 3]
+            force += mass * float((c[1] - c[2]) / (2 * h) @ GRAVITY_M_S2)
+    f_ext, m_ext = np.asarray(loads.tibia_force_n, float), np.asarray(loads.tibia_moment_nm, float)
+    if np.any(f_ext) or np.any(m_ext):
+        femur = poses[knee.femur] @ knee.femur_frame
+        tib = poses[knee.tibia] @ knee.tibia_frame
+        rel = np.einsum("nij,njk->nik", rigid_inverse(femur), tib)
+        dT = (rel[1] - rel[2]) / (2 * h)
+        W = dT[:3, :3] @ rel[0, :3, :3].T
+        w = np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2
+        force += float(dT[:3, 3] @ f_ext + w @ m_ext)
+    force += float(loads.generalized_n.get(knee.flexion, 0.0))
+    return force
+
+
 def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None = None,
                       loads: KneeLoads | None = None, settings: EquilibriumSettings | None = None,
                       raise_on_failure: bool = True, frozen_paths: tuple | None = None,

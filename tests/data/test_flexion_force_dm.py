@@ -1,0 +1,75 @@
+"""The generalized force on knee flexion (kneeflow.knee.equilibrium.flexion_generalized_force) on DM.osim:
+the ligaments' part is minus the derivative of their strain energy along flexion; an external
+tibial moment about the flexion axis is returned as itself; a quadriceps tension extends the knee."""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def dm(dm_dir):
+    from kneeflow.knee.model import knee_from_osim
+    return knee_from_osim(dm_dir / "DM.osim", contact="none")
+
+
+def _state(knee, flexion_deg):
+    from kneeflow.knee.equilibrium import KneeLoads, solve_equilibrium
+    return solve_equilibrium(knee, np.deg2rad(flexion_deg), None,
+                             KneeLoads(muscle_activation={m: 0.02 for m in knee.muscles}, gravity=False),
+                             raise_on_failure=False)
+
+
+def test_ligament_part_is_minus_the_energy_derivative(dm):
+    from kneeflow.knee.equilibrium import KneeLoads, flexion_generalized_force
+    from kneeflow.knee.ligaments import ligament_energy
+    q = _state(dm, 30.0).q
+    force = flexion_generalized_force(dm, np.deg2rad(30.0), q, KneeLoads(gravity=False))
+
+    def energy(flexion):
+        lengths = dm.ligament_paths.lengths(dm.coordinate_matrix(flexion, q[None]))[0]
+        s = dm.strands
+        return float(ligament_energy(lengths, s.slack_length_m, s.stiffness_n, s.transition_strain).sum())
+
+    h = 1e-5
+    expected = -(energy(np.deg2rad(30.0) + h) - energy(np.deg2rad(30.0) - h)) / (2 * h)
+    assert abs(expected) > 0.1                              # the ligaments do load flexion here
+    assert force == pytest.approx(expected, rel=1e-3, abs=1e-3)
+
+
+def test_external_moment_and_quadriceps(dm):
+    from kneeflow.calibrate.parameters import apply_parameters
+    from kneeflow.knee.equilibrium import KneeLoads, flexion_generalized_force
+    knee = apply_parameters(dm, {f"{b}.stiffness": 0.0 for b in dm.strands.bundles})
+    q = _state(dm, 45.0).q
+    base = flexion_generalized_force(knee, np.deg2rad(45.0), q, KneeLoads(gravity=False))
+    plus = flexion_generalized_force(knee, np.deg2rad(45.0), q,
+                                     KneeLoads(gravity=False, tibia_moment_nm=np.array([0.0, 0.0, 5.0])))
+    minus = flexion_generalized_force(knee, np.deg2rad(45.0), q,
+                                      KneeLoads(gravity=False, tibia_moment_nm=np.array([0.0, 0.0, -5.0])))
+    # the GS flexion axis is the femoral Z axis: a 5 N m moment about it is 5 N m on flexion
+    # (sign: knee_r rotates by -flexion about Z)
+    assert plus - base == pytest.approx(-5.0, rel=2e-3) and minus - base == pytest.approx(5.0, rel=2e-3)
+
+
+@pytest.fixture(scope="module")
+def dm_contact(dm_dir):
+    from kneeflow.knee.model import knee_from_osim
+    return knee_from_osim(dm_dir / "DM.osim", contact="ef")
+
+
+def test_quadriceps_extend_the_knee_through_the_patellar_tendon(dm_contact):
+    """Quadriceps tension acts on the patella; at the patella's equilibrium it reaches the tibia
+    through the patellar tendon: an extending flexion moment (negative)."""
+    from kneeflow.knee.equilibrium import KneeLoads, flexion_generalized_force, solve_equilibrium
+    dm = dm_contact
+    quads = {m: 300.0 for m in dm.muscles if m.startswith(("vas", "rect"))}
+    assert quads
+    flexion = np.deg2rad(45.0)
+    moments = []
+    for tension in ({}, quads):
+        loads = KneeLoads(muscle_tension_n=tension, muscle_activation={m: 0.02 for m in dm.muscles}, gravity=False)
+        state = solve_equilibrium(dm, flexion, _state(dm, 45.0).q, loads)
+        moments.append(flexion_generalized_force(dm, flexion, state.q, loads))
+    assert moments[1] - moments[0] < -10.0                  # > 1 cm of effective quadriceps moment arm
