@@ -337,6 +337,8 @@ class _Evaluator:
             energy -= float(f_ext @ (rel[0, :3, 3] - self.reference_tibia[:3, 3]))
             energy -= float(m_ext @ _rotation_vector(rel[0, :3, :3] @ self.reference_tibia[:3, :3].T))
         for name, value in self.loads.generalized_n.items():
+            if name not in self.index:       # the prescribed flexion's: see flexion_generalized_force
+                continue
             g[self.index[name]] -= float(value)
             energy -= float(value) * float(q[self.index[name]])
         if self.defect is not None:        # predicted exact-minus-frozen residual of inherited paths

@@ -62,6 +62,18 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
     return result
 
 
+def settle(knee: KneeModel, flexion_rad: float, loads: KneeLoads, settings: EquilibriumSettings | None = None,
+           max_step_deg: float = 5.0) -> KneeState:
+    """The equilibrium at ``flexion_rad`` reached from the model's default pose in flexion steps
+    of at most ``max_step_deg`` under ``loads`` (the start of a trial; the steps are not reported)."""
+    start = float(knee.osim.coordinates[knee.flexion].default_value)
+    steps = max(int(np.ceil(abs(flexion_rad - start) / np.deg2rad(max_step_deg))), 1)
+    ramp = np.linspace(start, flexion_rad, steps + 1)[1:]
+    lead = _solve_sequence(knee, "settle", ramp, [loads] * len(ramp), [{}] * len(ramp),
+                           settings or EquilibriumSettings())
+    return lead.states[-1]
+
+
 def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: float) -> np.ndarray:
     """The secondary coordinates at ``flexion`` from the last solutions: Lagrange polynomial in
     flexion through the last (up to three) frames of distinct flexion (quadratic, linear, or the

@@ -1,0 +1,247 @@
+"""The prediction stage as files (``results/<subject>/prediction/<trial>/``):
+
+* ``gains.csv``: the controller-gain design (maximin Latin hypercube, scikit-optimize): one row
+  per candidate, its gains, tracking RMS, status; ``qc.json`` names the best;
+* ``kinematics.csv``: Grood & Suntay TF and PF coordinates and the ``.osim`` coordinates per step;
+* ``forces.csv``: contact (TF medial, lateral, total; PF), every ligament bundle, every muscle,
+  both PID actuators;
+* ``pid.csv``: targets, outputs, errors and saturation of both controllers;
+* ``pressure/<frame>_<pair>.ply`` at peak flexion and at peak TF contact force;
+* ``stress.csv`` and ``stress/*.vtu`` (insert von Mises at those frames) with finite-element contact;
+* ``qc.json``: tracking RMS, residuals, time per step, the gains, the loading assumptions.
+
+Written to a staging folder and moved into place only when complete.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import InputError
+from ..knee.equilibrium import EquilibriumError, EquilibriumSettings
+from ..provenance import provenance, staged_directory, to_jsonable, write_json
+from .controllers import PIDGains
+from .load_controlled import ControllerSettings, LoadControlledResult, simulate_load_controlled
+from .trial import Targets, TrialLoads, distal_inertia_from_model, read_targets, read_trial_loads
+
+log = logging.getLogger("kneeflow.predict")
+
+SECTION_KEYS = {"time_step_s", "tuning_points", "seed", "quadriceps_limits_n", "rotation_limits_nm",
+                "quadriceps_gain_bounds", "rotation_gain_bounds", "activation", "contact", "fe", "equilibrium",
+                "damping_nm_s", "workers", "max_failed_fraction", "inertia_kgm2",
+                "min_flexion_deg"}
+#: default gain bounds: (kp, ki, kd) ranges of the quadriceps (N/rad, N/(rad s), N s/rad) and of
+#: the rotation torque (N m/rad, ...), spanning one decade around hand-tuned values on DM
+QUADRICEPS_GAIN_BOUNDS = [[1000.0, 10000.0], [500.0, 10000.0], [0.0, 300.0]]
+ROTATION_GAIN_BOUNDS = [[3.0, 60.0], [5.0, 120.0], [0.0, 1.0]]
+
+
+def _section(config_section: dict | None) -> dict:
+    section = dict(config_section or {})
+    unknown = sorted(set(section) - SECTION_KEYS)
+    if unknown:
+        raise InputError(None, f"prediction config: {', '.join(unknown)}", f"only {', '.join(sorted(SECTION_KEYS))}")
+    step = float(section.get("time_step_s", 0.02))
+    if not 1e-4 <= step <= 0.1:
+        raise InputError(None, "prediction.time_step_s", "a time step between 0.0001 and 0.1 s", step)
+    for key, default in (("quadriceps_gain_bounds", QUADRICEPS_GAIN_BOUNDS),
+                         ("rotation_gain_bounds", ROTATION_GAIN_BOUNDS)):
+        bounds = np.asarray(section.get(key, default), float)
+        if bounds.shape != (3, 2) or np.any(bounds[:, 0] > bounds[:, 1]) or np.any(bounds < 0):
+            raise InputError(None, f"prediction.{key}", "[[kp_lo, kp_hi], [ki_lo, ki_hi], [kd_lo, kd_hi]], "
+                             "0 <= lower <= upper", bounds.tolist())
+        section[key] = bounds
+    for key, default in (("quadriceps_limits_n", (-1000.0, 6000.0)), ("rotation_limits_nm", (-15.0, 15.0))):
+        low, high = map(float, section.get(key, default))
+        if not low < high:
+            raise InputError(None, f"prediction.{key}", "[lower, upper] with lower < upper", [low, high])
+        section[key] = (low, high)
+    return section
+
+
+def weight_bearing_window(targets: Targets, min_flexion_deg: float) -> tuple[float, float]:
+    """The span (s) from the first to the last time the target flexion reaches ``min_flexion_deg``:
+    the flexed, weight-bearing part of the activity, where the quadriceps carry the flexion moment
+    (near extension a lunge's knee is loaded into extension, which a quadriceps controller cannot
+    hold and the knee model, without a posterior capsule, does not stop)."""
+    above = np.flatnonzero(targets.flexion_rad >= np.deg2rad(min_flexion_deg))
+    if len(above) < 2:
+        raise InputError(targets.source, "knee flexion", f"a trial flexed beyond {min_flexion_deg:g} deg "
+                         "(prediction.min_flexion_deg)", f"at most {np.rad2deg(targets.flexion_rad.max()):.1f} deg")
+    return float(targets.time_s[above[0]]), float(targets.time_s[above[-1]])
+
+
+def _resampled(targets: Targets, step_s: float, window: tuple[float, float]) -> tuple[np.ndarray, np.ndarray,
+                                                                                     np.ndarray | None]:
+    t = np.arange(window[0], window[1] + 1e-9, step_s)
+    flexion = np.interp(t, targets.time_s, targets.flexion_rad)
+    rotation = (np.interp(t, targets.time_s, targets.internal_rotation_rad)
+                if targets.internal_rotation_rad is not None else None)
+    return t, flexion, rotation
+
+
+def _controller_settings(section: dict, vector: np.ndarray) -> ControllerSettings:
+    return ControllerSettings(inertia_kgm2=section.get("inertia_kgm2"),quadriceps_gains=PIDGains(*map(float, vector[:3])),
+                              quadriceps_limits_n=section["quadriceps_limits_n"],
+                              rotation_gains=PIDGains(*map(float, vector[3:6])) if len(vector) > 3 else
+                              PIDGains(0.0), rotation_limits_nm=section["rotation_limits_nm"],
+                              damping_nm_s=float(section.get("damping_nm_s", 0.0)))
+
+
+def _run(vector, spec, values, targets, loads, section) -> LoadControlledResult:
+    from ..calibrate.calibrate import cached_knee
+    from ..calibrate.parameters import apply_parameters
+    knee = apply_parameters(cached_knee(spec), values)
+    window = weight_bearing_window(targets, float(section.get("min_flexion_deg", 20.0)))
+    t, flexion, rotation = _resampled(targets, float(section.get("time_step_s", 0.02)), window)
+    return simulate_load_controlled(knee, t, flexion, lambda time_s: loads.at(time_s, knee), rotation,
+                                    _controller_settings(section, np.asarray(vector, float)),
+                                    EquilibriumSettings(**section.get("equilibrium", {})))
+
+
+def _tracking(vector, spec, values, targets, loads, section) -> dict:
+    """The tracking RMS (deg) of one gain vector (module level: runs in a worker process)."""
+    start = time.perf_counter()
+    try:
+        rms = _run(vector, spec, values, targets, loads, section).tracking_rms()
+        return {"status": "ok", "message": "", **rms, "criterion_deg": float(sum(rms.values())),
+                "wall_s": time.perf_counter() - start}
+    except (EquilibriumError, ValueError, FloatingPointError) as exc:
+        return {"status": "failed", "message": f"{type(exc).__name__}: {exc}"[:500], "criterion_deg": np.inf,
+                "wall_s": time.perf_counter() - start}
+
+
+def tune_gains(spec, values, targets: Targets, loads: TrialLoads, section: dict, n: int, seed: int = 0,
+               workers: int = 1) -> pd.DataFrame:
+    """Maximin Latin hypercube (scikit-optimize ``Lhs``) of the controllers' (kp, ki, kd), each
+    candidate a whole simulation scored by its tracking RMS (flexion + rotation, deg)."""
+    from skopt.sampler import Lhs
+    from skopt.space import Space
+
+    bounds = np.vstack([section["quadriceps_gain_bounds"]]
+                       + ([section["rotation_gain_bounds"]] if targets.internal_rotation_rad is not None else []))
+    space = Space([(float(lo), float(hi) if hi > lo else float(lo) + 1e-12) for lo, hi in bounds])
+    design = np.asarray(Lhs(criterion="maximin", iterations=1000).generate(space.dimensions, n, random_state=seed))
+    function = functools.partial(_tracking, spec=spec, values=values, targets=targets, loads=loads, section=section)
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            results = list(pool.map(function, design))
+    else:
+        results = [function(v) for v in design]
+    names = ["quadriceps_kp", "quadriceps_ki", "quadriceps_kd", "rotation_kp", "rotation_ki", "rotation_kd"]
+    rows = []
+    for k, (vector, result) in enumerate(zip(design, results)):
+        rows.append({"candidate": k, **dict(zip(names, map(float, vector))), **result})
+        log.info("gains %d/%d: %s", k + 1, n, f"{result['criterion_deg']:.3g} deg" if result["status"] == "ok"
+                 else result["message"][:200])
+    return pd.DataFrame(rows)
+
+
+def _tables(knee, result: LoadControlledResult):
+    from ..knee.simulate import SimulationResult
+    from ..knee.stage import forces_table, kinematics_table
+
+    labels = [{"time_s": float(t)} for t in result.time_s]
+    sim = SimulationResult("prediction", result.states, labels, result.seconds)
+    kinematics = kinematics_table(knee, sim)
+    forces = forces_table(knee, sim)
+    forces["quadriceps_pid_N"] = result.quadriceps_n
+    forces["rotation_pid_Nm"] = result.rotation_torque_nm
+    pid = pd.DataFrame({
+        "time_s": result.time_s,
+        "target_flexion_rad": result.target_flexion_rad, "flexion_rad": result.flexion_rad,
+        "flexion_error_rad": result.flexion_rad - result.target_flexion_rad,
+        "flexion_rate_rad_s": result.flexion_rate_rad_s, "flexion_moment_nm": result.flexion_moment_nm,
+        "quadriceps_n": result.quadriceps_n, "quadriceps_saturated": result.quadriceps_saturated,
+        "target_internal_rotation_rad": result.target_internal_rotation_rad,
+        "internal_rotation_rad": result.internal_rotation_rad,
+        "internal_rotation_error_rad": result.internal_rotation_rad - result.target_internal_rotation_rad,
+        "rotation_torque_nm": result.rotation_torque_nm, "rotation_saturated": result.rotation_saturated})
+    return sim, kinematics, forces, pid
+
+
+def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
+                   geometry_dir=None, workers: int = 1) -> dict:
+    """Tune the gains, run the best, write the files into ``out_dir``; return the QC summary."""
+    from ..calibrate.stage import knee_spec_from_config, read_calibrated
+    from ..knee.stage import write_pressure_maps, write_stress
+
+    section = _section(config_section)
+    t0 = time.perf_counter()
+    knee_path = Path(knee_path)
+    if not knee_path.is_file():
+        raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
+    spec = knee_spec_from_config(knee_path, section, geometry_dir)
+    values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
+    targets = read_targets(trial_path)
+    loads = read_trial_loads(loads_path, float(section.get("activation", 0.02)))
+    # the flexion inertia of the shank and foot from the musculoskeletal model (the knee model's
+    # bodies may be truncated by the CT's field of view)
+    scaled = Path(loads_path) / "scaled_model.json" if loads.source else None
+    if section.get("inertia_kgm2") is None and scaled is not None and scaled.is_file():
+        section["inertia_kgm2"] = distal_inertia_from_model(scaled)
+    if loads.source and (targets.time_s[0] < loads.time_s[0] - 1e-6 or targets.time_s[-1] > loads.time_s[-1] + 1e-6):
+        raise InputError(trial_path, "time_s", f"times within the loads' {loads.time_s[0]:g}-{loads.time_s[-1]:g} s",
+                         f"{targets.time_s[0]:g}-{targets.time_s[-1]:g} s")
+    n = int(section.get("tuning_points", 20))
+    table = tune_gains(spec, values, targets, loads, section, n, int(section.get("seed", 0)), workers)
+    ok = table[table["status"] == "ok"]
+    if ok.empty or len(ok) < (1 - float(section.get("max_failed_fraction", 0.5))) * n:
+        raise InputError(trial_path, "prediction", "controller gains with which the simulation runs through",
+                         f"{n - len(ok)} of {n} candidates failed: "
+                         + "; ".join(sorted(set(table.loc[table['status'] != 'ok', 'message'].str[:160]))[:3]))
+    best = ok.loc[ok["criterion_deg"].idxmin()]
+    gain_columns = [c for c in ("quadriceps_kp", "quadriceps_ki", "quadriceps_kd", "rotation_kp", "rotation_ki",
+                                "rotation_kd") if c in table.columns]
+    vector = best[gain_columns].to_numpy(float)
+    from ..calibrate.calibrate import cached_knee
+    from ..calibrate.parameters import apply_parameters
+    knee = apply_parameters(cached_knee(spec), values)
+    result = _run(vector, spec, values, targets, loads, section)
+    sim, kinematics, forces, pid = _tables(knee, result)
+    tf_total = forces[[c for c in forces.columns if c.startswith("knee_contact_total_N")]].sum(axis=1)
+    frames = sorted({int(np.argmax(result.flexion_rad)), int(tf_total.idxmax())})
+    qc = {
+        "trial": str(trial_path), "steps": len(result.time_s),
+        "window_s": [float(result.time_s[0]), float(result.time_s[-1])],
+        "min_flexion_deg": float(section.get("min_flexion_deg", 20.0)), "time_step_s": float(section.get("time_step_s", 0.02)),
+        "tracking": result.tracking_rms(), "rotation_tracked": targets.internal_rotation_rad is not None,
+        "gains": dict(zip(gain_columns, map(float, vector))), "tuning_candidates": n,
+        "tuning_failed": int(n - len(ok)),
+        "quadriceps_saturated_steps": int(result.quadriceps_saturated.sum()),
+        "rotation_saturated_steps": int(result.rotation_saturated.sum()),
+        "max_abs_residual": [float(np.abs(s.residual).max()) for s in result.states],
+        "seconds_per_step": {"mean": float(np.mean(result.seconds)), "max": float(np.max(result.seconds))},
+        "pressure_frames": frames, "parameters": values,
+        "flexion_inertia_kgm2": section.get("inertia_kgm2"),
+        "loading": {"distal loads": "-tau of the inverse dynamics on the knee coordinates (id.csv), gravity in tau"
+                    if loads.source else "none: gravity on, muscles at the activation",
+                    "passengers": sorted(loads.muscle_tension_n), "quadriceps": "PID",
+                    "rotation": "PID torque about the femoral GS Y axis" if targets.internal_rotation_rad is not None
+                    else "free (no measured rotation in the trial)",
+                    "medial-lateral hip load": "none (not needed: varus-valgus held by contact and ligaments)"},
+        "wall_s": time.perf_counter() - t0,
+        "provenance": provenance({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in section.items()},
+                                 {"knee": knee_path, "trial": targets.source,
+                                  **({"params": params_path} if values else {}),
+                                  **({"loads_id": Path(loads_path) / "id.csv",
+                                      "loads_muscles": Path(loads_path) / "muscle_forces.csv"} if loads.source else {})}),
+    }
+    with staged_directory(out_dir, subdirs=("pressure",)) as tmp:
+        table.to_csv(tmp / "gains.csv", index=False, float_format="%.6g")
+        kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
+        forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
+        pid.to_csv(tmp / "pid.csv", index=False, float_format="%.9g")
+        qc["pressure_maps"] = write_pressure_maps(knee, sim, frames, tmp / "pressure")
+        if any(hasattr(p.model, "von_mises") for p in knee.contacts):
+            (tmp / "stress").mkdir(exist_ok=True)
+            write_stress(knee, sim, frames, tmp / "stress").to_csv(tmp / "stress.csv", index=False, float_format="%.6g")
+        write_json(tmp / "qc.json", to_jsonable(qc))
+    return qc

@@ -1,0 +1,149 @@
+"""The inputs of a load-controlled trial: the knee flexion (and rotation) to follow and the loads.
+
+* Targets (:func:`read_targets`): a Grood & Suntay kinematics CSV (``tf_flexion_*`` and, to
+  track rotation, ``tf_internal_rotation_*``; the calibration stage's reader) or the
+  musculoskeletal stage's ``ik.csv`` (``knee_flex_r_rad``: flexion only; its knee rotation is the
+  generic model's coupling curve in that model's frames, not a measurement, so it is not tracked).
+* Loads (:func:`read_trial_loads`), from the musculoskeletal stage's trial folder:
+  ``id.csv``, the inverse-dynamics generalized forces tau of the knee's coordinates: the loads of
+  the distal segments (ground reaction through the foot and ankle, their weight and inertia)
+  reach the knee model as the generalized forces -tau on its coordinates of the same name
+  (OpenSim-JAM layout in both models: rotations Z/X/Y, translations along the femoral axes; an
+  approximation where the two models' knee frames differ by the subject's landmarks vs the
+  scaled generic model, a few mm and degrees); gravity is then off in the knee model (it is in
+  tau); ``muscle_forces.csv``: the tensions of the hamstrings and gastrocnemii (the quadriceps
+  are the controller's), other knee muscles at a low activation.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import InputError
+from ..knee.equilibrium import KneeLoads
+
+KNEE_COORDINATES = ("knee_flex_r", "knee_add_r", "knee_rot_r", "knee_tx_r", "knee_ty_r", "knee_tz_r")
+#: muscles whose tension comes from the musculoskeletal stage (the quadriceps are controlled)
+PASSENGER_PREFIXES = ("bflh", "bfsh", "semimem", "semiten", "gasmed", "gaslat", "sart", "grac", "tfl")
+
+
+@dataclass
+class Targets:
+    """Knee flexion (rad) over ``time_s`` (s) and, when measured, GS internal rotation (rad)."""
+
+    time_s: np.ndarray
+    flexion_rad: np.ndarray
+    internal_rotation_rad: np.ndarray | None = None
+    source: str = ""
+
+
+@dataclass
+class TrialLoads:
+    """Generalized forces (N, N m) on the knee coordinates and muscle tensions (N) over ``time_s``."""
+
+    time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    generalized_n: dict[str, np.ndarray] = field(default_factory=dict)
+    muscle_tension_n: dict[str, np.ndarray] = field(default_factory=dict)
+    activation: float = 0.02
+    source: str = ""
+
+    def at(self, time_s: float, knee) -> KneeLoads:
+        """The loads at ``time_s`` (linear interpolation; held beyond the ends) for ``knee``."""
+        if not len(self.time_s):
+            return KneeLoads(muscle_activation={m: self.activation for m in knee.muscles}, gravity=True)
+        general = {c: float(np.interp(time_s, self.time_s, v)) for c, v in self.generalized_n.items()
+                   if c in knee.osim.coordinate_names}
+        tension = {m: float(np.interp(time_s, self.time_s, v)) for m, v in self.muscle_tension_n.items()
+                   if m in knee.muscles}
+        activation = {m: self.activation for m in knee.muscles if m not in tension}
+        return KneeLoads(muscle_tension_n=tension, muscle_activation=activation, gravity=False, generalized_n=general)
+
+
+def _csv(path: Path, what: str) -> pd.DataFrame:
+    if not path.is_file():
+        raise InputError(path, what, "an existing CSV file", "no such file")
+    frame = pd.read_csv(path)
+    if "time_s" not in frame.columns:
+        raise InputError(path, "column time_s", "the time of each row (s)", f"columns {', '.join(frame.columns[:6])}")
+    t = frame["time_s"].to_numpy(float)
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise InputError(path, "column time_s", "finite, increasing times (s)", "not increasing or missing")
+    return frame
+
+
+def read_targets(path: str | os.PathLike) -> Targets:
+    """Targets from a GS kinematics CSV, an ``ik.csv`` or a musculoskeletal trial folder."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "ik.csv"
+    frame = _csv(path, "trial kinematics")
+    if "knee_flex_r_rad" in frame.columns:
+        flexion = frame["knee_flex_r_rad"].to_numpy(float)
+        rotation = None
+    else:
+        from ..calibrate.measured import read_kinematics_csv
+        measured = read_kinematics_csv(path)
+        flexion = measured.flexion_rad
+        rotation = measured.tibiofemoral.get("internal_rotation_rad")
+    if not np.all(np.isfinite(flexion)) or np.abs(flexion).max() > np.deg2rad(170):
+        raise InputError(path, "knee flexion", "finite knee flexion in radians (|q| <= 170 deg)",
+                         f"up to {np.rad2deg(np.nanmax(np.abs(flexion))):.0f} deg or missing")
+    return Targets(frame["time_s"].to_numpy(float), flexion, rotation, str(path))
+
+
+def distal_inertia_from_model(scaled_model_json: str | os.PathLike, side: str = "r") -> float:
+    """Moment of inertia (kg m^2) of the shank and foot (tibia, talus, calcaneus, toes of the
+    musculoskeletal stage's scaled model) about the knee flexion axis at the model's default
+    pose (parallel-axis theorem; axis: the knee joint's parent-frame Z through the tibia's origin)."""
+    from ..ms.kinematics import body_transforms
+    from ..ms.scaling import load_scaled_model
+
+    model, _ = load_scaled_model(scaled_model_json)
+    poses = body_transforms(model)
+    joint = model.joints.get(f"knee_{side}")
+    if joint is None:
+        raise InputError(scaled_model_json, f"joint knee_{side}", "the knee joint of the scaled model", "missing")
+    tibia = f"tibia_{side}"
+    parent = poses[joint.parent_body] @ joint.parent_offset
+    axis, origin = parent[:3, 2], poses[tibia][:3, 3]
+    total = 0.0
+    for name in (tibia, f"talus_{side}", f"calcn_{side}", f"toes_{side}"):
+        if name not in model.bodies:
+            continue
+        body, T = model.bodies[name], poses[name]
+        a_local = T[:3, :3].T @ axis
+        d = T[:3, :3] @ body.mass_center + T[:3, 3] - origin
+        d_perp = d - (d @ axis) * axis
+        total += float(a_local @ body.inertia @ a_local) + body.mass * float(d_perp @ d_perp)
+    return total
+
+
+def read_trial_loads(folder: str | os.PathLike | None, activation: float = 0.02) -> TrialLoads:
+    """Loads from a musculoskeletal trial folder (``id.csv``, ``muscle_forces.csv``), or none
+    (``folder`` None / 'none': gravity on and every muscle at ``activation``)."""
+    if folder is None or str(folder).lower() == "none":
+        return TrialLoads(activation=activation)
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "--loads", "the musculoskeletal stage's trial folder (id.csv, muscle_forces.csv)",
+                         "no such folder")
+    ident = _csv(folder / "id.csv", "inverse dynamics")
+    columns = {c: f"{c}_{'moment_Nm' if c[5:].startswith(('flex', 'add', 'rot')) else 'force_N'}"
+               for c in KNEE_COORDINATES}
+    missing = [col for col in columns.values() if col not in ident.columns]
+    if missing:
+        raise InputError(folder / "id.csv", f"columns {', '.join(missing)}", "the knee coordinates' generalized forces",
+                         "missing")
+    time_s = ident["time_s"].to_numpy(float)
+    generalized = {c: -ident[col].to_numpy(float) for c, col in columns.items()}
+    forces = _csv(folder / "muscle_forces.csv", "muscle forces")
+    tension = {}
+    for column in forces.columns:
+        if column.endswith("_N") and column.startswith(PASSENGER_PREFIXES):
+            tension[column[:-2]] = np.interp(time_s, forces["time_s"].to_numpy(float), forces[column].to_numpy(float))
+    return TrialLoads(time_s, generalized, tension, activation, str(folder))
