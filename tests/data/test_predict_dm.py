@@ -66,3 +66,18 @@ def test_bad_input(dm_dir, tmp_path):
     with pytest.raises(InputError, match="knee_add_r_moment_Nm"):
         run_prediction(dm_dir / "DM.osim", None, trial, trial, tmp_path / "o", {})
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_runs_and_reports_bad_input(dm_dir, tmp_path, capsys):
+    from kneeflow.cli import main
+    trial = tmp_path / "trial"
+    trial.mkdir()
+    _trial(trial, duration_s=0.5)
+    config = tmp_path / "config.yaml"
+    config.write_text("prediction: {tuning_points: 2, time_step_s: 0.05, min_flexion_deg: 25.0}\n")
+    assert main(["-q", "predict", "--knee", str(dm_dir / "DM.osim"), "--params", "none", "--trial", str(trial),
+                 "--loads", str(trial), "--out", str(tmp_path / "out"), "--config", str(config)]) == 0
+    assert (tmp_path / "out" / "pid.csv").is_file()
+    assert main(["-q", "predict", "--knee", str(tmp_path / "no.osim"), "--params", "none", "--trial", str(trial),
+                 "--loads", str(trial), "--out", str(tmp_path / "out2")]) == 2
+    assert "no.osim" in capsys.readouterr().err

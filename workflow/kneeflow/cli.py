@@ -134,6 +134,15 @@ def _cmd_calibrate(args) -> dict:
     return {k: qc[k] for k in ("best_objective", "initial", "evaluations", "failed", "wall_s")}
 
 
+def _cmd_predict(args) -> dict:
+    from .predict.stage import run_prediction
+
+    section = dict(_read_config(args.config).get("prediction", {}))
+    qc = run_prediction(args.knee, args.params, args.trial, args.loads, args.out, section,
+                        geometry_dir=args.geometry, workers=args.workers)
+    return {k: qc[k] for k in ("tracking", "gains", "steps", "tuning_failed", "wall_s")}
+
+
 def _cmd_osim(args) -> dict:
     from .ms.osim import parse_osim
 
@@ -246,6 +255,21 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "kinematics.csv, qc.json)")
     cal.add_argument("--config", help="YAML config; its 'calibration:' section is used")
     cal.set_defaults(func=_cmd_calibrate)
+
+    pred = sub.add_parser("predict", help="stage 4: load-controlled prediction (PID quadriceps force and "
+                                          "internal-external torque; gains by Latin hypercube)")
+    pred.add_argument("--knee", required=True, help="the knee: an OpenSim-JAM .osim")
+    pred.add_argument("--params", required=True, help="calibrated.yaml of the calibration, or 'none'")
+    pred.add_argument("--trial", required=True, help="the flexion (and rotation) to follow: a Grood & Suntay CSV, "
+                                                      "the musculoskeletal stage's ik.csv or its trial folder")
+    pred.add_argument("--loads", required=True, help="the musculoskeletal stage's trial folder (id.csv, "
+                                                      "muscle_forces.csv, scaled_model.json), or 'none'")
+    pred.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
+    pred.add_argument("--workers", type=int, default=1, help="processes for the gain tuning")
+    pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, forces.csv, pid.csv, "
+                                                    "pressure/, qc.json)")
+    pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")
+    pred.set_defaults(func=_cmd_predict)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
     osim.add_argument("model", help="OpenSim 4.x model file")
