@@ -23,6 +23,7 @@ from ..errors import InputError
 from ..knee.equilibrium import EquilibriumSettings, KneeLoads
 from ..knee.simulate import SimulationResult, _solve_sequence
 from ..knee.validate import check_flexion_range
+from ..tables import read_time_table
 from .measured import MeasuredKinematics
 
 
@@ -55,14 +56,8 @@ def read_muscle_forces(path: str | os.PathLike, **kwargs) -> TrialLoads:
     """Muscle tensions from a ``time_s``, ``<muscle>_N`` CSV (the musculoskeletal stage's
     ``muscle_forces.csv``); ``kwargs`` set the other :class:`TrialLoads` fields."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "loads", "an existing muscle_forces.csv (time_s, <muscle>_N columns)", "no such file")
-    frame = pd.read_csv(path)
-    if "time_s" not in frame.columns:
-        raise InputError(path, "column time_s", "the time of each row (s)", f"columns {', '.join(frame.columns[:5])}")
+    frame = read_time_table(path, "loads", "an existing muscle_forces.csv (time_s, <muscle>_N columns)")
     time_s = frame["time_s"].to_numpy(float)
-    if not np.all(np.isfinite(time_s)) or np.any(np.diff(time_s) <= 0):
-        raise InputError(path, "column time_s", "finite, increasing times (s)", "not increasing or missing")
     tension = {}
     for column in frame.columns:
         if not column.endswith("_N"):

@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
 from ..errors import InputError
 from ..knee.equilibrium import KneeLoads
+from ..tables import read_time_table
 
 KNEE_COORDINATES = ("knee_flex_r", "knee_add_r", "knee_rot_r", "knee_tx_r", "knee_ty_r", "knee_tz_r")
 #: muscles whose tension comes from the musculoskeletal stage (the quadriceps are controlled)
@@ -64,24 +64,12 @@ class TrialLoads:
         return KneeLoads(muscle_tension_n=tension, muscle_activation=activation, gravity=False, generalized_n=general)
 
 
-def _csv(path: Path, what: str) -> pd.DataFrame:
-    if not path.is_file():
-        raise InputError(path, what, "an existing CSV file", "no such file")
-    frame = pd.read_csv(path)
-    if "time_s" not in frame.columns:
-        raise InputError(path, "column time_s", "the time of each row (s)", f"columns {', '.join(frame.columns[:6])}")
-    t = frame["time_s"].to_numpy(float)
-    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-        raise InputError(path, "column time_s", "finite, increasing times (s)", "not increasing or missing")
-    return frame
-
-
 def read_targets(path: str | os.PathLike) -> Targets:
     """Targets from a GS kinematics CSV, an ``ik.csv`` or a musculoskeletal trial folder."""
     path = Path(path)
     if path.is_dir():
         path = path / "ik.csv"
-    frame = _csv(path, "trial kinematics")
+    frame = read_time_table(path, "trial kinematics")
     if "knee_flex_r_rad" in frame.columns:
         flexion = frame["knee_flex_r_rad"].to_numpy(float)
         rotation = None
@@ -132,7 +120,7 @@ def read_trial_loads(folder: str | os.PathLike | None, activation: float = 0.02)
     if not folder.is_dir():
         raise InputError(folder, "--loads", "the musculoskeletal stage's trial folder (id.csv, muscle_forces.csv)",
                          "no such folder")
-    ident = _csv(folder / "id.csv", "inverse dynamics")
+    ident = read_time_table(folder / "id.csv", "inverse dynamics")
     columns = {c: f"{c}_{'moment_Nm' if c[5:].startswith(('flex', 'add', 'rot')) else 'force_N'}"
                for c in KNEE_COORDINATES}
     missing = [col for col in columns.values() if col not in ident.columns]
@@ -141,7 +129,7 @@ def read_trial_loads(folder: str | os.PathLike | None, activation: float = 0.02)
                          "missing")
     time_s = ident["time_s"].to_numpy(float)
     generalized = {c: -ident[col].to_numpy(float) for c, col in columns.items()}
-    forces = _csv(folder / "muscle_forces.csv", "muscle forces")
+    forces = read_time_table(folder / "muscle_forces.csv", "muscle forces")
     tension = {}
     for column in forces.columns:
         if column.endswith("_N") and column.startswith(PASSENGER_PREFIXES):
