@@ -186,6 +186,32 @@ def _loaded_start(knee, flexion_rad: float, loads: KneeLoads, shares: dict, flex
     return solve_equilibrium(knee, flexion_rad, state.q, start_loads, equilibrium, frozen_paths=state.frozen_paths), bias
 
 
+def _interpolated(a: KneeLoads, b: KneeLoads, w: float) -> KneeLoads:
+    """(1 - w) a + w b, key by key (a key missing on one side counts as 0)."""
+    def mix(x: dict, y: dict) -> dict:
+        return {k: (1 - w) * x.get(k, 0.0) + w * y.get(k, 0.0) for k in set(x) | set(y)}
+    return replace(b, muscle_tension_n=mix(a.muscle_tension_n, b.muscle_tension_n),
+                   muscle_activation=mix(a.muscle_activation, b.muscle_activation),
+                   generalized_n=mix(a.generalized_n, b.generalized_n),
+                   tibia_force_n=(1 - w) * np.asarray(a.tibia_force_n, float) + w * np.asarray(b.tibia_force_n, float),
+                   tibia_moment_nm=(1 - w) * np.asarray(a.tibia_moment_nm, float) + w * np.asarray(b.tibia_moment_nm, float))
+
+
+def _step_equilibrium(knee, previous: KneeState, previous_loads: KneeLoads, flexion_rad: float, loads: KneeLoads,
+                      equilibrium: EquilibriumSettings) -> KneeState:
+    """The secondary equilibrium at this step from the last one; when the direct solve fails,
+    by continuation: flexion and loads moved from the last step's in four sub-steps."""
+    try:
+        return solve_equilibrium(knee, flexion_rad, previous.q, loads, equilibrium, frozen_paths=previous.frozen_paths)
+    except EquilibriumError:
+        state = previous
+        for w in (0.25, 0.5, 0.75, 1.0):
+            theta = (1 - w) * previous.flexion_rad + w * flexion_rad
+            state = solve_equilibrium(knee, theta, state.q, _interpolated(previous_loads, loads, w), equilibrium,
+                                      frozen_paths=state.frozen_paths)
+        return state
+
+
 def _internal_rotation(knee, state: KneeState) -> float:
     return float(knee.grood_suntay({b: T[None] for b, T in state.poses.items()})["tf_internal_rotation_rad"][0])
 
@@ -221,7 +247,7 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
     # start at rest: the loaded equilibrium at the first flexion and the balancing quadriceps tension
     first, quad_pid.bias = _loaded_start(knee, theta, loads_at(float(time_s[0])), shares, flexor_shares,
                                          settings.quadriceps_limits_n, equilibrium)
-    q, frozen, ie_now = first.q, first.frozen_paths, _internal_rotation(knee, first)
+    previous, previous_loads, ie_now = first, None, _internal_rotation(knee, first)
     for k, t in enumerate(time_s):
         start = time.perf_counter()
         dt = time_s[1] - time_s[0] if k == 0 else t - time_s[k - 1]
@@ -231,7 +257,7 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
         loads = replace(_with_quadriceps(base, shares, quad, flexor_shares),
                         tibia_moment_nm=np.asarray(base.tibia_moment_nm, float) + np.array([0.0, torque, 0.0]))
         try:
-            state = solve_equilibrium(knee, theta, q, loads, equilibrium, frozen_paths=frozen)
+            state = _step_equilibrium(knee, previous, previous_loads or loads, theta, loads, equilibrium)
         except EquilibriumError as exc:
             raise EquilibriumError(f"load-controlled step at t = {t:.3f} s (flexion {np.rad2deg(theta):.1f} deg, "
                                    f"quadriceps {quad:.0f} N): {exc}", exc.residual, exc.q) from None
@@ -241,7 +267,7 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
                            ("quad_sat", quad_sat), ("torque", torque), ("torque_sat", torque_sat), ("moment", moment)):
             rows[key][k] = value
         states.append(state)
-        q, frozen = state.q, state.frozen_paths
+        previous, previous_loads = state, loads
         if k + 1 < n:                                      # semi-implicit Euler to the next time
             h = time_s[k + 1] - t
             omega += h * (moment - settings.damping_nm_s * omega) / inertia

@@ -40,6 +40,10 @@ SECTION_KEYS = {"time_step_s", "tuning_points", "seed", "quadriceps_limits_n", "
 #: default gain bounds: (kp, ki, kd) ranges of the quadriceps (N/rad, N/(rad s), N s/rad) and of
 #: the rotation torque (N m/rad, ...), spanning one decade around hand-tuned values on DM
 QUADRICEPS_GAIN_BOUNDS = [[1000.0, 10000.0], [500.0, 10000.0], [0.0, 300.0]]
+#: equilibrium tolerances under weight-bearing loads (~10^3 N through the joint): 0.5 N and
+#: 0.05 N m are ~0.05 % of the loads, moving the secondary coordinates by ~0.005 mm / 0.005 deg
+#: (the passive default, 0.1 N / 0.005 N m, is below the contact force's smoothness at such loads)
+EQUILIBRIUM_TOLERANCES = {"force_tol_n": 0.5, "moment_tol_nm": 0.05}
 ROTATION_GAIN_BOUNDS = [[3.0, 60.0], [5.0, 120.0], [0.0, 1.0]]
 
 
@@ -96,14 +100,34 @@ def _controller_settings(section: dict, vector: np.ndarray) -> ControllerSetting
 
 
 def _run(vector, spec, values, targets, loads, section) -> LoadControlledResult:
+    from dataclasses import replace
+
     from ..calibrate.calibrate import cached_knee
     from ..calibrate.parameters import apply_parameters
+    from .load_controlled import flexion_inertia
     knee = apply_parameters(cached_knee(spec), values)
     window = weight_bearing_window(targets, float(section.get("min_flexion_deg", 20.0)))
     t, flexion, rotation = _resampled(targets, float(section.get("time_step_s", 0.02)), window)
-    return simulate_load_controlled(knee, t, flexion, lambda time_s: loads.at(time_s, knee), rotation,
-                                    _controller_settings(section, np.asarray(vector, float)),
-                                    EquilibriumSettings(**section.get("equilibrium", {})))
+    settings = _controller_settings(section, np.asarray(vector, float))
+    settings.inertia_kgm2 = settings.inertia_kgm2 or flexion_inertia(knee, flexion[0])
+    # the inverse dynamics' tau holds the shank and foot's own inertial moment I theta''; the
+    # forward dynamics adds it again, so the measured one is taken out of the applied load
+    acceleration = np.gradient(np.gradient(targets.flexion_rad, targets.time_s), targets.time_s)
+    flex = knee.flexion
+
+    def loads_at(time_s: float):
+        base = loads.at(time_s, knee)
+        if not loads.source:
+            return base
+        general = dict(base.generalized_n)
+        general[flex] = general.get(flex, 0.0) + settings.inertia_kgm2 * float(
+            np.interp(time_s, targets.time_s, acceleration))
+        return replace(base, generalized_n=general)
+
+    rate0 = float(np.interp(t[0], targets.time_s, np.gradient(targets.flexion_rad, targets.time_s)))
+    return simulate_load_controlled(knee, t, flexion, loads_at, rotation, settings,
+                                    EquilibriumSettings(**{**EQUILIBRIUM_TOLERANCES, **section.get("equilibrium", {})}),
+                                    initial_flexion_rate_rad_s=rate0)
 
 
 def _tracking(vector, spec, values, targets, loads, section) -> dict:
@@ -220,6 +244,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
         "max_abs_residual": [float(np.abs(s.residual).max()) for s in result.states],
         "seconds_per_step": {"mean": float(np.mean(result.seconds)), "max": float(np.max(result.seconds))},
         "pressure_frames": frames, "parameters": values,
+        "equilibrium_tolerances": {**EQUILIBRIUM_TOLERANCES, **section.get("equilibrium", {})},
         "flexion_inertia_kgm2": section.get("inertia_kgm2"),
         "loading": {"distal loads": "-tau of the inverse dynamics on the knee coordinates (id.csv), gravity in tau"
                     if loads.source else "none: gravity on, muscles at the activation",

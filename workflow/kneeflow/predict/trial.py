@@ -11,7 +11,8 @@
   (OpenSim-JAM layout in both models: rotations Z/X/Y, translations along the femoral axes; an
   approximation where the two models' knee frames differ by the subject's landmarks vs the
   scaled generic model, a few mm and degrees); gravity is then off in the knee model (it is in
-  tau); ``muscle_forces.csv``: the tensions of the hamstrings and gastrocnemii (the quadriceps
+  tau), and the shank-foot inertial moment I theta''(measured) is taken out of -tau on flexion
+  (the forward dynamics adds I theta'' itself: ``predict.stage``); ``muscle_forces.csv``: the tensions of the hamstrings and gastrocnemii (the quadriceps
   are the controller's), other knee muscles at a low activation.
 """
 
