@@ -46,7 +46,8 @@ def main(argv=None) -> int:
     from kneeflow.calibrate.measured import read_measured_kinematics
     from kneeflow.calibrate.parameters import parameter_space
     from kneeflow.calibrate.recovery import write_recovery
-    from kneeflow.calibrate.stage import knee_spec_from_config, run_calibration, settings_from_config, trial_loads_from_config
+    from kneeflow.calibrate.stage import run_calibration, settings_from_config, trial_loads_from_config
+    from kneeflow.knee.spec import knee_spec_from_config
 
     section = dict(yaml.safe_load((REPO / "config" / "config.yaml").read_text())["calibration"])
     section["workers"] = 2

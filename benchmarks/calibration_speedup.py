@@ -20,12 +20,12 @@ from lenhart_setup import REPO, available, lenhart_spec, passive_trial
 def design_speedup(function, parameters, points) -> dict:
     """Wall time of evaluating ``points`` on 2 and on 1 worker processes, the speed-up, and
     whether both give the same objectives."""
-    from kneeflow.calibrate import calibrate as calibrate_module
+    from kneeflow.knee.spec import clear_knee_cache
     from kneeflow.calibrate.design import evaluate_points
 
     wall, objectives = {}, {}
     for workers in (2, 1):
-        calibrate_module._KNEES.clear()          # every process builds its knee once, inside the timing
+        clear_knee_cache()                        # every process builds its knee once, inside the timing
         start = time.perf_counter()
         done = evaluate_points(function, parameters, points, "design", workers)
         wall[str(workers)] = time.perf_counter() - start

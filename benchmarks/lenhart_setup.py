@@ -22,7 +22,7 @@ def available(benchmark: str) -> bool:
 
 def lenhart_spec(cartilage_mm: float = 2.0):
     """The knee's build recipe (a picklable KneeSpec for the worker processes)."""
-    from kneeflow.calibrate.calibrate import KneeSpec
+    from kneeflow.knee.spec import KneeSpec
     return KneeSpec(str(LENHART / "lenhart2015.osim"), "ef",
                     derived_meshes=(("lenhart2015-R-femur-cartilage.stl", "lenhart2015-R-femur-subchondral-bone.stl",
                                      cartilage_mm * 1e-3),))

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
+from ..knee.spec import KneeSpec, cached_knee
 from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine,
                      timed_call)
 from .measured import MeasuredKinematics
@@ -31,33 +32,6 @@ from .parameters import Parameter, apply_parameters
 from .trial import TrialLoads, kinematic_error, model_kinematics, simulate_trial
 
 log = logging.getLogger("kneeflow.calibrate")
-
-
-@dataclass(frozen=True)
-class KneeSpec:
-    """How to build the knee (picklable, so that worker processes rebuild it once each)."""
-
-    path: str
-    contact: str | tuple = "ef"           # one model for all pairs, or ((pair, model), ...)
-    geometry_dir: str | None = None
-    derived_meshes: tuple = ()            # ((mesh file, offset_of, offset_m), ...)
-    fe_settings: tuple = ()               # ((key, value), ...)
-
-    def build(self):
-        from ..knee.model import knee_from_osim
-        derived = {m: {"offset_of": src, "offset_m": t} for m, src, t in self.derived_meshes}
-        contact = dict(self.contact) if isinstance(self.contact, tuple) else self.contact
-        return knee_from_osim(self.path, contact=contact, geometry_dir=self.geometry_dir,
-                              derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None)
-
-
-_KNEES: dict = {}
-
-
-def cached_knee(spec: KneeSpec):
-    if spec not in _KNEES:
-        _KNEES[spec] = spec.build()
-    return _KNEES[spec]
 
 
 @dataclass

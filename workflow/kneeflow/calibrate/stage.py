@@ -26,7 +26,8 @@ import yaml
 from ..errors import InputError
 from ..knee.equilibrium import EquilibriumSettings
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
-from .calibrate import CalibrationSettings, KneeSpec, cached_knee, calibrate, design_chunk
+from ..knee.spec import KneeSpec, cached_knee, knee_spec_from_config
+from .calibrate import CalibrationSettings, calibrate, design_chunk
 from .design import DesignFailed, Evaluation, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
@@ -61,15 +62,6 @@ def settings_from_config(section: dict) -> CalibrationSettings:
             raise InputError(None, "calibration.max_failed_fraction", "a fraction in [0, 1)", value)
         kwargs["max_failed_fraction"] = value
     return CalibrationSettings(**kwargs)
-
-
-def knee_spec_from_config(knee_path: Path, section: dict, geometry_dir) -> KneeSpec:
-    """How to build the knee: contact model(s), FE settings, derived meshes of the section."""
-    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
-    contact = section.get("contact", "ef")
-    contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
-    fe = tuple(sorted((section.get("fe") or {}).items()))
-    return KneeSpec(str(knee_path), contact, str(geometry_dir) if geometry_dir else None, derived, fe)
 
 
 def trial_loads_from_config(loads_path, section: dict) -> TrialLoads:

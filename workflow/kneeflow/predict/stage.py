@@ -26,6 +26,7 @@ import pandas as pd
 
 from ..errors import InputError
 from ..knee.equilibrium import EquilibriumError, EquilibriumSettings
+from ..knee.spec import cached_knee, knee_spec_from_config
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
 from .controllers import PIDGains
 from .load_controlled import ControllerSettings, LoadControlledResult, simulate_load_controlled
@@ -102,7 +103,6 @@ def _controller_settings(section: dict, vector: np.ndarray) -> ControllerSetting
 def _run(vector, spec, values, targets, loads, section) -> LoadControlledResult:
     from dataclasses import replace
 
-    from ..calibrate.calibrate import cached_knee
     from ..calibrate.parameters import apply_parameters
     from .load_controlled import flexion_inertia
     knee = apply_parameters(cached_knee(spec), values)
@@ -194,7 +194,7 @@ def _tables(knee, result: LoadControlledResult):
 def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
                    geometry_dir=None, workers: int = 1) -> dict:
     """Tune the gains, run the best, write the files into ``out_dir``; return the QC summary."""
-    from ..calibrate.stage import knee_spec_from_config, read_calibrated
+    from ..calibrate.stage import read_calibrated
     from ..knee.stage import write_pressure_maps, write_stress
 
     section = _section(config_section)
@@ -225,7 +225,6 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
     gain_columns = [c for c in ("quadriceps_kp", "quadriceps_ki", "quadriceps_kd", "rotation_kp", "rotation_ki",
                                 "rotation_kd") if c in table.columns]
     vector = best[gain_columns].to_numpy(float)
-    from ..calibrate.calibrate import cached_knee
     from ..calibrate.parameters import apply_parameters
     knee = apply_parameters(cached_knee(spec), values)
     result = _run(vector, spec, values, targets, loads, section)

@@ -1,0 +1,51 @@
+"""How to build a knee model, as a small picklable value (:class:`KneeSpec`), and a per-process
+cache of the built knees (:func:`cached_knee`): worker processes of the calibration and the
+prediction rebuild a knee once each, or inherit it from a forked parent."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class KneeSpec:
+    """The arguments of :func:`kneeflow.knee.model.knee_from_osim`, hashable."""
+
+    path: str
+    contact: str | tuple = "ef"           # one model for all pairs, or ((pair, model), ...)
+    geometry_dir: str | None = None
+    derived_meshes: tuple = ()            # ((mesh file, offset_of, offset_m), ...)
+    fe_settings: tuple = ()               # ((key, value), ...)
+
+    def build(self):
+        from .model import knee_from_osim
+        derived = {m: {"offset_of": src, "offset_m": t} for m, src, t in self.derived_meshes}
+        contact = dict(self.contact) if isinstance(self.contact, tuple) else self.contact
+        return knee_from_osim(self.path, contact=contact, geometry_dir=self.geometry_dir,
+                              derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None)
+
+
+_KNEES: dict = {}
+
+
+def cached_knee(spec: KneeSpec):
+    """The knee of ``spec``, built once per process."""
+    if spec not in _KNEES:
+        _KNEES[spec] = spec.build()
+    return _KNEES[spec]
+
+
+def clear_knee_cache() -> None:
+    """Forget the built knees (benchmarks timing the build)."""
+    _KNEES.clear()
+
+
+def knee_spec_from_config(knee_path, section: dict, geometry_dir=None) -> KneeSpec:
+    """A spec from a config section: ``contact`` (one model or per pair), ``fe`` settings,
+    ``derived_meshes`` ({mesh file: {offset_of, offset_m}})."""
+    derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
+    contact = section.get("contact", "ef")
+    contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
+    fe = tuple(sorted((section.get("fe") or {}).items()))
+    return KneeSpec(str(Path(knee_path)), contact, str(geometry_dir) if geometry_dir else None, derived, fe)
