@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 import warnings
 from pathlib import Path
+
+from figures import write_figures
 
 import yaml
 from calibration_speedup import design_speedup
@@ -76,10 +77,7 @@ def main(argv=None) -> int:
                           **design_speedup(function, parameters,
                                            latin_hypercube(parameters, args.speedup_points, seed=1))}
     figures["speedup_target"] = 1.7
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(figures, indent=2, default=float) + "\n")
-    print(json.dumps(figures, indent=2, default=float))
+    write_figures(args.out, figures)
     return 0
 
 

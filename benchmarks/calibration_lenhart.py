@@ -16,10 +16,10 @@ Usage: ``.venv/bin/python benchmarks/calibration_lenhart.py [--design 32] [--ref
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
-from pathlib import Path
+
+from figures import write_figures
 
 
 from lenhart_setup import LENHART, REPO, available, lenhart_spec
@@ -103,10 +103,7 @@ def main(argv=None) -> int:
         "trials": report,
         "sensitivity": result.sensitivity.to_dict(orient="records"),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from kneeflow.provenance import to_jsonable
-    out.write_text(json.dumps(to_jsonable(figures), indent=2) + "\n")
+    write_figures(args.out, figures, echo=False)
     for name, r in report.items():
         print(name, "before", {k: round(v, 3) for k, v in r["before"].items()},
               "after", {k: round(v, 3) for k, v in r["after"].items()}, "meets", r["meets_targets"])

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import time
 import warnings
-from pathlib import Path
+
+from figures import write_figures
 
 from lenhart_setup import REPO, available, lenhart_spec, passive_trial
 
@@ -60,10 +60,7 @@ def main(argv=None) -> int:
                                  settings=settings)
     figures = {"points": args.points, "frames_per_evaluation": len(settings.frames),
                **design_speedup(function, parameters, latin_hypercube(parameters, args.points, seed=0))}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(figures, indent=2) + "\n")
-    print(json.dumps(figures, indent=2))
+    write_figures(args.out, figures)
     return 0
 
 

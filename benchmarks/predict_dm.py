@@ -10,11 +10,12 @@ Usage: ``.venv/bin/python benchmarks/predict_dm.py [--points 20] [--step 0.02]``
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from figures import write_figures
 
 import numpy as np
 import pandas as pd
@@ -63,10 +64,7 @@ def main(argv=None) -> int:
                                         "median": float(gains["criterion_deg"].median())},
                "seconds_per_step": qc["seconds_per_step"], "wall_s": wall,
                "quadriceps_saturated_steps": qc["quadriceps_saturated_steps"]}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(figures, indent=2) + "\n")
-    print(json.dumps(figures, indent=2))
+    write_figures(args.out, figures)
     return 0
 
 

@@ -75,28 +75,32 @@ def quadriceps_shares(knee, prefixes=QUADRICEPS_PREFIXES) -> dict[str, float]:
     return dict(zip(names, fmax / fmax.sum()))
 
 
+def axis_inertia(bodies, axis: np.ndarray, origin: np.ndarray) -> float:
+    """Moment of inertia (kg m^2) about the line through ``origin`` along the unit ``axis``
+    (world frame) of ``bodies``: (mass, 3x3 inertia about the mass centre in the body frame,
+    mass centre in the body frame, 4x4 body pose); I = sum a' I_b a + m d_perp^2 (parallel axis)."""
+    total = 0.0
+    for mass, inertia, mass_center, T in bodies:
+        a_local = T[:3, :3].T @ axis
+        d = T[:3, :3] @ mass_center + T[:3, 3] - origin
+        d_perp = d - (d @ axis) * axis
+        total += float(a_local @ inertia @ a_local) + mass * float(d_perp @ d_perp)
+    return total
+
+
 def flexion_inertia(knee, flexion_rad: float = 0.0, q: np.ndarray | None = None) -> float:
     """Moment of inertia (kg m^2) about the knee's flexion axis of the bodies the flexion moves
-    (the tibia and the bodies distal to it in the model), at ``flexion_rad``: I = sum_b
-    a' I_b a + m_b d_b^2 (parallel axis), a the femoral GS Z axis through the tibial GS origin."""
+    (the tibia and the bodies distal to it in the model), at ``flexion_rad``: the femoral GS Z
+    axis through the tibial GS origin (:func:`axis_inertia`)."""
     q = knee.default_secondary() if q is None else np.asarray(q, float)
     values = {c: np.array([q[j]]) for j, c in enumerate(knee.secondary)}
     values[knee.flexion] = np.array([float(flexion_rad)])
     poses = knee.fast_poses(values, 1)
     femur = poses[knee.femur][0] @ knee.femur_frame
-    axis = femur[:3, 2]
     origin = (poses[knee.tibia][0] @ knee.tibia_frame)[:3, 3]
-    total = 0.0
-    for b in knee.gravity_bodies:
-        if b == knee.patella or b not in knee.osim.bodies:
-            continue
-        body = knee.osim.bodies[b]
-        T = poses[b][0]
-        com = T[:3, :3] @ body.mass_center + T[:3, 3]
-        a_local = T[:3, :3].T @ axis
-        d = com - origin
-        d_perp = d - (d @ axis) * axis
-        total += float(a_local @ body.inertia @ a_local) + body.mass * float(d_perp @ d_perp)
+    bodies = [(knee.osim.bodies[b].mass, knee.osim.bodies[b].inertia, knee.osim.bodies[b].mass_center, poses[b][0])
+              for b in knee.gravity_bodies if b != knee.patella and b in knee.osim.bodies]
+    total = axis_inertia(bodies, femur[:3, 2], origin)
     if total <= 0:
         raise ValueError("the bodies distal to the knee have no mass: give ControllerSettings.inertia_kgm2")
     return total

@@ -91,6 +91,7 @@ def distal_inertia_from_model(scaled_model_json: str | os.PathLike, side: str = 
     pose (parallel-axis theorem; axis: the knee joint's parent-frame Z through the tibia's origin)."""
     from ..ms.kinematics import body_transforms
     from ..ms.scaling import load_scaled_model
+    from .load_controlled import axis_inertia
 
     model, _ = load_scaled_model(scaled_model_json)
     poses = body_transforms(model)
@@ -99,17 +100,9 @@ def distal_inertia_from_model(scaled_model_json: str | os.PathLike, side: str = 
         raise InputError(scaled_model_json, f"joint knee_{side}", "the knee joint of the scaled model", "missing")
     tibia = f"tibia_{side}"
     parent = poses[joint.parent_body] @ joint.parent_offset
-    axis, origin = parent[:3, 2], poses[tibia][:3, 3]
-    total = 0.0
-    for name in (tibia, f"talus_{side}", f"calcn_{side}", f"toes_{side}"):
-        if name not in model.bodies:
-            continue
-        body, T = model.bodies[name], poses[name]
-        a_local = T[:3, :3].T @ axis
-        d = T[:3, :3] @ body.mass_center + T[:3, 3] - origin
-        d_perp = d - (d @ axis) * axis
-        total += float(a_local @ body.inertia @ a_local) + body.mass * float(d_perp @ d_perp)
-    return total
+    names = [n for n in (tibia, f"talus_{side}", f"calcn_{side}", f"toes_{side}") if n in model.bodies]
+    bodies = [(model.bodies[n].mass, model.bodies[n].inertia, model.bodies[n].mass_center, poses[n]) for n in names]
+    return axis_inertia(bodies, parent[:3, 2], poses[tibia][:3, 3])
 
 
 def read_trial_loads(folder: str | os.PathLike | None, activation: float = 0.02) -> TrialLoads:
