@@ -298,7 +298,9 @@ class _Evaluator:
         # contact: generalized force from the triangle forces at q, tangent from the perturbed poses
         contacts = {}
         for pair in knee.contacts:
-            X = _pair_transforms(pair, poses)                        # casting -> target, per row
+            Xc = poses[pair.casting_body] @ pair.casting_in_body
+            Xt = poses[pair.target_body] @ pair.target_in_body
+            X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)     # casting -> target, per row
             result = pair.model.evaluate(X[0])
             contacts[pair.name] = result
             contact_energy = _contact_energy(pair.model, result)
@@ -309,19 +311,31 @@ class _Evaluator:
             g -= Qc
             if tangent and M is not None:
                 K += _contact_tangent(pair.model, result, X, A, h)
+        # gravity: Q_g = sum_b m_b g . dc_b/dq
         if self.loads.gravity and self.masses:
-            Qg, potential = _gravity_work(knee, self.masses, poses, h)
-            g -= Qg
-            energy += potential
+            for b, mass in self.masses.items():
+                com = knee.osim.bodies[b].mass_center
+                T = poses[b]
+                c = np.einsum("nij,j->ni", T[:, :3, :3], com) + T[:, :3, 3]
+                dc = (c[1::2] - c[2::2]) / (2 * h)
+                g -= mass * dc @ GRAVITY_M_S2
+                energy -= mass * float(c[0] @ GRAVITY_M_S2)
         # external wrench on the tibia (femoral GS frame), at the tibial GS origin
         f_ext, m_ext = np.asarray(self.loads.tibia_force_n, float), np.asarray(self.loads.tibia_moment_nm, float)
         if np.any(f_ext) or np.any(m_ext):
-            Qw, rel0 = _tibial_wrench_work(knee, f_ext, m_ext, poses, h)
-            g -= Qw
+            femur = poses[knee.femur] @ knee.femur_frame
+            tib = poses[knee.tibia] @ knee.tibia_frame
+            rel = np.einsum("nij,njk->nik", rigid_inverse(femur), tib)
+            dT = (rel[1::2] - rel[2::2]) / (2 * h)
+            v = dT[:, :3, 3]
+            # angular velocity w from dR R^T (skew)
+            W = np.einsum("nij,kj->nik", dT[:, :3, :3], rel[0, :3, :3])
+            w = np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1) / 2
+            g -= v @ f_ext + w @ m_ext
             if self.reference_tibia is None:
-                self.reference_tibia = rel0
-            energy -= float(f_ext @ (rel0[:3, 3] - self.reference_tibia[:3, 3]))
-            energy -= float(m_ext @ _rotation_vector(rel0[:3, :3] @ self.reference_tibia[:3, :3].T))
+                self.reference_tibia = rel[0]
+            energy -= float(f_ext @ (rel[0, :3, 3] - self.reference_tibia[:3, 3]))
+            energy -= float(m_ext @ _rotation_vector(rel[0, :3, :3] @ self.reference_tibia[:3, :3].T))
         for name, value in self.loads.generalized_n.items():
             if name not in self.index:       # the prescribed flexion's: see flexion_generalized_force
                 continue
@@ -349,40 +363,6 @@ class _Evaluator:
     def converged(self, g: np.ndarray, factor: float = 1.0) -> bool:
         tol = np.where(self.rotational, self.settings.moment_tol_nm, self.settings.force_tol_n)
         return bool(np.all(np.abs(g) <= factor * tol))
-
-
-def _pair_transforms(pair, poses: dict) -> np.ndarray:
-    """Casting -> target transforms of a contact pair at each pose row (n, 4, 4)."""
-    Xc = poses[pair.casting_body] @ pair.casting_in_body
-    Xt = poses[pair.target_body] @ pair.target_in_body
-    return np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)
-
-
-def _gravity_work(knee: KneeModel, masses: dict, poses: dict, h: float) -> tuple[np.ndarray, float]:
-    """Gravity's generalized forces Q_g = sum_b m_b g . dc_b/dq over the pose rows (0, +h, -h per
-    coordinate), and its potential energy at row 0 (J)."""
-    Q, potential = 0.0, 0.0
-    for b, mass in masses.items():
-        com = knee.osim.bodies[b].mass_center
-        T = poses[b]
-        c = np.einsum("nij,j->ni", T[:, :3, :3], com) + T[:, :3, 3]
-        Q = Q + mass * ((c[1::2] - c[2::2]) / (2 * h)) @ GRAVITY_M_S2
-        potential -= mass * float(c[0] @ GRAVITY_M_S2)
-    return np.asarray(Q, float), potential
-
-
-def _tibial_wrench_work(knee: KneeModel, force_n: np.ndarray, moment_nm: np.ndarray, poses: dict,
-                        h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Generalized forces of a wrench on the tibia (femoral GS frame, at the tibial GS origin)
-    over the pose rows (0, +h, -h per coordinate), and the tibia-in-femur pose of row 0."""
-    femur = poses[knee.femur] @ knee.femur_frame
-    tib = poses[knee.tibia] @ knee.tibia_frame
-    rel = np.einsum("nij,njk->nik", rigid_inverse(femur), tib)
-    dT = (rel[1::2] - rel[2::2]) / (2 * h)
-    # angular velocity w from dR R^T (skew)
-    W = np.einsum("nij,kj->nik", dT[:, :3, :3], rel[0, :3, :3])
-    w = np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1) / 2
-    return dT[:, :3, 3] @ force_n + w @ moment_nm, rel[0]
 
 
 def _contact_energy(model, result) -> float:
@@ -459,15 +439,26 @@ def flexion_generalized_force(knee: KneeModel, flexion_rad: float, q: np.ndarray
     force = -float((L[1] - L[2]) / (2 * h) @ knee.strands.forces(L[0]))
     force -= float((Lm[1] - Lm[2]) / (2 * h) @ ev.muscle_forces(Lm[0]))
     for pair in knee.contacts:
-        X = _pair_transforms(pair, poses)
+        Xc = poses[pair.casting_body] @ pair.casting_in_body
+        Xt = poses[pair.target_body] @ pair.target_in_body
+        X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)
         result = pair.model.evaluate(X[0])
         Qc, _ = _contact_virtual_work(X[0], ((X[1] - X[2]) / (2 * h))[None], result)
         force += float(Qc[0])
     if loads.gravity and ev.masses:
-        force += float(_gravity_work(knee, ev.masses, poses, h)[0][0])
+        for b, mass in ev.masses.items():
+            com = knee.osim.bodies[b].mass_center
+            c = np.einsum("nij,j->ni", poses[b][:, :3, :3], com) + poses[b][:, :3, 3]
+            force += mass * float((c[1] - c[2]) / (2 * h) @ GRAVITY_M_S2)
     f_ext, m_ext = np.asarray(loads.tibia_force_n, float), np.asarray(loads.tibia_moment_nm, float)
     if np.any(f_ext) or np.any(m_ext):
-        force += float(_tibial_wrench_work(knee, f_ext, m_ext, poses, h)[0][0])
+        femur = poses[knee.femur] @ knee.femur_frame
+        tib = poses[knee.tibia] @ knee.tibia_frame
+        rel = np.einsum("nij,njk->nik", rigid_inverse(femur), tib)
+        dT = (rel[1] - rel[2]) / (2 * h)
+        W = dT[:3, :3] @ rel[0, :3, :3].T
+        w = np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2
+        force += float(dT[:3, 3] @ f_ext + w @ m_ext)
     force += float(loads.generalized_n.get(knee.flexion, 0.0))
     return force
 
