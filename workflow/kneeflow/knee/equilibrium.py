@@ -153,6 +153,7 @@ class _Evaluator:
         self.observed_defect = None      # exact-minus-inherited-frozen residual seen at the first check
         self._hessians = None            # d2L/dq2 of the frozen paths (kept for ``hessian_reuse_rad``)
         self._hessian_flexion = None
+        self._contact_terms = None       # (q bytes, pair -> contact terms) of the last evaluation
 
     def _batch(self, q: np.ndarray, steps: np.ndarray):
         """Poses (and full coordinates when needed) of q and q + each row of ``steps``. Only the
@@ -297,20 +298,32 @@ class _Evaluator:
                 K += self._geometric_stiffness(q, F, Fm)
         # contact: generalized force from the triangle forces at q, tangent from the perturbed poses
         contacts = {}
+        # the contact terms depend on q only: a refreeze re-evaluates the same q with new paths,
+        # and reuses them (the same numbers as evaluating again)
+        key = q.tobytes()
+        cached = self._contact_terms if self._contact_terms is not None and self._contact_terms[0] == key else None
+        terms = {}
         for pair in knee.contacts:
-            Xc = poses[pair.casting_body] @ pair.casting_in_body
-            Xt = poses[pair.target_body] @ pair.target_in_body
-            X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)     # casting -> target, per row
-            result = pair.model.evaluate(X[0])
+            if cached is not None and pair.name in cached[1] and (not tangent or cached[1][pair.name][4] is not None
+                                                                   or cached[1][pair.name][3] is None):
+                result, contact_energy, Qc, M, Kc = cached[1][pair.name]
+            else:
+                Xc = poses[pair.casting_body] @ pair.casting_in_body
+                Xt = poses[pair.target_body] @ pair.target_in_body
+                X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)     # casting -> target, per row
+                result = pair.model.evaluate(X[0])
+                contact_energy = _contact_energy(pair.model, result)
+                A = (X[1::2] - X[2::2]) / (2 * h)                         # dX/dq_i (11, 4, 4)
+                Qc, M = _contact_virtual_work(X[0], A, result)
+                Kc = _contact_tangent(pair.model, result, X, A, h) if tangent and M is not None else None
+            terms[pair.name] = (result, contact_energy, Qc, M, Kc)
             contacts[pair.name] = result
-            contact_energy = _contact_energy(pair.model, result)
             energy += contact_energy
             elastic_energy += contact_energy
-            A = (X[1::2] - X[2::2]) / (2 * h)                         # dX/dq_i (11, 4, 4)
-            Qc, M = _contact_virtual_work(X[0], A, result)
             g -= Qc
             if tangent and M is not None:
-                K += _contact_tangent(pair.model, result, X, A, h)
+                K += Kc
+        self._contact_terms = (key, terms)
         # gravity: Q_g = sum_b m_b g . dc_b/dq
         if self.loads.gravity and self.masses:
             for b, mass in self.masses.items():
