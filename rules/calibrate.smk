@@ -45,9 +45,10 @@ rule calibration_design:
         chunk=r"\d+",
     params:
         loads=calibration_loads,
-        # what the design depends on (a change of the refinement's settings reruns calibrate only)
+        # what the design depends on (a change of the refinement's or the identifiability's
+        # settings reruns calibrate only)
         section=lambda wc: {k: v for k, v in config.get("calibration", {}).items()
-                            if k not in ("refinement_calls", "batch")},
+                            if k not in ("refinement_calls", "batch", "identifiable_within_sd")},
         chunks=lambda wc: design_chunk_count(),
     log:
         "logs/{subject}/calibration_design_{chunk}.log",
@@ -68,6 +69,7 @@ rule calibrate:
         doe="results/{subject}/calibration/doe.csv",
         calibrated="results/{subject}/calibration/calibrated.yaml",
         sensitivity="results/{subject}/calibration/sensitivity.csv",
+        identifiability="results/{subject}/calibration/identifiability.csv",
         kinematics="results/{subject}/calibration/kinematics.csv",
         qc=report("results/{subject}/calibration/qc.json", category="Calibration",
                   caption="../workflow/report/calibration_qc.rst"),

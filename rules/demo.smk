@@ -79,6 +79,7 @@ rule demo_calibration_validation:
     input:
         calibrated="results/demo/calibration/calibrated.yaml",
         sensitivity="results/demo/calibration/sensitivity.csv",
+        identifiability="results/demo/calibration/identifiability.csv",
         truth="resources/demo/truth/ligament_properties.json",
     output:
         report("results/demo/calibration/validation.json", category="Calibration",

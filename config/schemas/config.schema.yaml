@@ -102,6 +102,7 @@ properties:
         additionalProperties: {type: number, minimum: 0}
       frame_stride: {type: integer, minimum: 1, default: 1}
       max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.25}
+      identifiable_within_sd: {type: number, exclusiveMinimum: 0, maximum: 10, default: 1.0, description: "a parameter is identifiable when its linearised 95 % half-width is at most this many literature sd"}
       contact:
         description: "ef or fe for every contact pair, or per pair ({knee_contact: fe, pf_contact: ef})"
         oneOf:

@@ -41,6 +41,12 @@ def test_calibrate_writes_every_file(lenhart, tmp_path):
     assert qc["best_objective"] <= qc["initial"]["objective"] + 1e-9 or qc["evaluations"] == 4
     sensitivity = pd.read_csv(out / "sensitivity.csv")
     assert list(sensitivity["step_sd"]) == [-1.0, 1.0]
+    identifiability = pd.read_csv(out / "identifiability.csv")
+    assert list(identifiability["parameter"]) == ["ACLam.reference_strain"]
+    row = identifiability.iloc[0]
+    assert row["standard_error"] > 0 and row["half_width_95"] == pytest.approx(1.959964 * row["standard_error"], rel=1e-5)
+    assert bool(row["identifiable"]) == bool(row["half_width_95"] <= row["prior_sd"])
+    assert qc["identifiable"] + qc["not_identifiable"] == ["ACLam.reference_strain"]
     kin = pd.read_csv(out / "kinematics.csv")
     assert {"measured_tf_anterior_translation_m", "initial_tf_anterior_translation_m",
             "calibrated_tf_anterior_translation_m", "acl_deficient_tf_anterior_translation_m",

@@ -41,7 +41,7 @@ def test_calibration_rule_and_rerun_on_a_bound_change(repo, dm_dir, tmp_path):
     assert run.returncode == 0, run.stderr[-3000:]
     out = tmp_path / "results" / "lenhart" / "calibration"
     assert all((out / name).is_file() for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv",
-                                                   "kinematics.csv", "qc.json"))
+                                                   "identifiability.csv", "kinematics.csv", "qc.json"))
     assert (tmp_path / "logs" / "lenhart" / "calibrate.log").is_file()
     unchanged = _snakemake(repo, tmp_path, "-n")
     assert "Nothing to be done" in unchanged.stdout + unchanged.stderr

@@ -128,7 +128,7 @@ def test_demo_scaling_recovers_the_subject_size(workdir):
 
 def test_demo_calibration_recovers_the_hidden_truth(workdir):
     """Issue 5 on the demo, in the default run: the calibrated AP and IE RMS within 1.2 x the
-    measurement noise, and every reference strain the sensitivity shows identifiable within 0.02
+    measurement noise, and every reference strain the linearised identifiability shows identifiable within 0.02
     of the hidden truth (the others reported as not identifiable)."""
     validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
     assert validation["fit_within_limit"], validation["fit"]

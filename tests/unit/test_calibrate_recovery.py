@@ -24,32 +24,44 @@ def _sensitivity(rows):
     return pd.DataFrame(rows, columns=["parameter", "step_sd", "value", "status", "delta_objective"])
 
 
-def test_identifiable_parameters_and_the_fit_against_the_noise():
-    # objective scatter: sqrt(2 * 0.3^2 / (2 * 18)) = 0.0707; identifiable above 2x = 0.1414
+def _identifiability(rows):
+    table = pd.DataFrame(rows, columns=["parameter", "identifiable", "half_width_95", "standard_error",
+                                        "standard_error_alone", "strongest_correlation", "correlated_with"])
+    table["within_sd"] = 1.0
+    return table
+
+
+def test_recovery_follows_the_calibrations_identifiability_and_reports_the_fit_against_the_noise():
     sens = _sensitivity([["PCLal.reference_strain", -1, -0.005, "ok", 0.5],
                          ["PCLal.reference_strain", 1, 0.025, "ok", 0.2],
                          ["LCL.reference_strain", -1, 0.03, "ok", 0.05],
                          ["LCL.reference_strain", 1, 0.07, "ok", 0.14],
                          ["LCL.stiffness", 1, 2900.0, "failed", np.nan]])
-    out = calibration_recovery(_calibrated(0.015, 0.05, 0.33, 0.40), sens, TRUTH)
-    assert out["identifiability_rule"].startswith("a +-1 sd step raises the objective by >= 0.1414")
+    ident = _identifiability([["PCLal.reference_strain", True, 0.008, 0.004, 0.003, -0.6, "LCL.reference_strain"],
+                              ["LCL.reference_strain", False, 0.05, 0.025, 0.004, -0.6, "PCLal.reference_strain"],
+                              ["LCL.stiffness", False, np.inf, np.inf, np.inf, np.nan, np.nan]])
+    out = calibration_recovery(_calibrated(0.015, 0.05, 0.33, 0.40), sens, ident, TRUTH)
+    assert "95 % half-width" in out["identifiability_rule"] and "1.0" in out["identifiability_rule"]
     pcl, lcl = out["parameters"]["PCLal.reference_strain"], out["parameters"]["LCL.reference_strain"]
     assert pcl["identifiable"] and pcl["recovered"] and pcl["error"] == pytest.approx(0.005)
-    assert not lcl["identifiable"] and not lcl["recovered"]                  # 0.05 and 0.14 < 0.1414
+    assert pcl["objective_rise_at_1sd"] == [0.5, 0.2] and pcl["correlated_with"] == "LCL.reference_strain"
+    assert not lcl["identifiable"] and not lcl["recovered"] and lcl["error_within_half_width"]   # 0.04 <= 0.05
     assert out["parameters"]["LCL.stiffness"]["true"] == 2400.0             # the truth keeps the atlas stiffness
-    assert not out["parameters"]["LCL.stiffness"]["identifiable"]           # its only step failed
+    assert not out["parameters"]["LCL.stiffness"]["identifiable"]
     assert out["identifiable"] == ["PCLal.reference_strain"] and out["identifiable_recovered"] is True
     assert out["fit"]["ap"]["ratio_to_noise"] == pytest.approx(1.1) and out["fit"]["ap"]["within_limit"]
     assert out["fit"]["ie"]["ratio_to_noise"] == pytest.approx(4 / 3) and not out["fit_within_limit"]
 
 
-def test_a_step_clipped_to_the_calibrated_value_does_not_count():
-    sens = _sensitivity([["PCLal.reference_strain", -1, 0.02, "ok", 0.9],
-                         ["PCLal.reference_strain", 1, 0.04, "ok", 0.0]])
-    out = calibration_recovery(_calibrated(0.04, 0.09, 0.3, 0.3), sens, TRUTH)
-    assert out["parameters"]["PCLal.reference_strain"]["objective_rise_at_1sd"] == [0.9]
-    assert out["parameters"]["PCLal.reference_strain"]["identifiable"]
+def test_an_identifiable_parameter_outside_the_tolerance_fails_the_recovery():
+    sens = _sensitivity([["PCLal.reference_strain", -1, 0.02, "ok", 0.9]])
+    ident = _identifiability([["PCLal.reference_strain", True, 0.01, 0.005, 0.005, np.nan, np.nan],
+                              ["LCL.reference_strain", False, 0.1, 0.05, 0.01, np.nan, np.nan],
+                              ["LCL.stiffness", False, np.inf, np.inf, np.inf, np.nan, np.nan]])
+    out = calibration_recovery(_calibrated(0.04, 0.09, 0.3, 0.3), sens, ident, TRUTH)
     assert out["identifiable_recovered"] is False                            # error 0.03 > 0.02
+    with pytest.raises(InputError, match="a row per calibrated parameter"):
+        calibration_recovery(_calibrated(0.04, 0.09, 0.3, 0.3), sens, ident.iloc[:1], TRUTH)
 
 
 def test_extension_flexion_resamples_the_movement_from_full_extension(tmp_path):

@@ -5,7 +5,8 @@ from kneeflow.snakemake_support import run_rule
 
 
 def main():
-    write_recovery(snakemake.input.calibrated, snakemake.input.sensitivity, snakemake.input.truth,
+    write_recovery(snakemake.input.calibrated, snakemake.input.sensitivity,
+                   snakemake.input.identifiability, snakemake.input.truth,
                    snakemake.output[0], tolerance=float(snakemake.params.tolerance))
 
 

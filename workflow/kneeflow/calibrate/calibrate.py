@@ -25,11 +25,12 @@ import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
+from .identifiability import parameter_identifiability, sensitivity_jacobian
 from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine,
                      timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
-from .trial import TrialLoads, kinematic_error, model_kinematics, simulate_trial
+from .trial import DOFS, TrialLoads, kinematic_error, model_kinematics, simulate_trial
 
 log = logging.getLogger("kneeflow.calibrate")
 
@@ -47,6 +48,7 @@ class CalibrationSettings:
     max_failed_fraction: float = 0.25
     acl_bundles: tuple = ("ACLam", "ACLpl")
     pcl_bundles: tuple = ("PCLal", "PCLpm")
+    identifiable_within_sd: float = 1.0              # 95 % half-width <= this x the parameter's sd
 
 
 def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
@@ -66,6 +68,7 @@ class CalibrationResult:
     sensitivity: pd.DataFrame
     kinematics: pd.DataFrame
     history: list[float]
+    identifiability: pd.DataFrame | None = None
 
 
 def _peaks(knee, result) -> dict:
@@ -181,6 +184,7 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
             row.update({f"delta_{k}": v - calibrated["peaks"][k] for k, v in run["peaks"].items()})
             rows.append(row)
     sensitivity = pd.DataFrame(rows)
+    identifiability = _identifiability(parameters, found, calibrated, ran, jobs, measured, settings)
 
     # kinematics: measured, initial, calibrated, ACL- and PCL-deficient
     frames = np.arange(measured.n_frames) if settings.frames is None else np.asarray(settings.frames)
@@ -198,4 +202,29 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
             table[f"{label}_tf_{column}"] = values
     history = list(np.minimum.accumulate([float(e.result["objective"]) if e.ok else np.inf for e in evaluations]))
     return CalibrationResult(parameters, evaluations, found, dict(initial["error"]), sensitivity,
-                             pd.DataFrame(table), history)
+                             pd.DataFrame(table), history, identifiability)
+
+
+def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict, jobs: dict,
+                     measured: MeasuredKinematics, settings: CalibrationSettings) -> pd.DataFrame:
+    """The linearised identifiability of the parameters (:mod:`.identifiability`) from the
+    calibrated run and the +-1 sd runs, over the objective's DOFs (mm, deg)."""
+    frames = np.arange(measured.n_frames) if settings.frames is None else np.asarray(settings.frames)
+    residuals, model = {}, {}
+    for d in settings.dofs:
+        column, _, scale = DOFS[d]
+        model[d] = np.asarray(calibrated["kinematics"][column], float) * scale
+        residuals[d] = model[d] - measured.tibiofemoral[column][frames] * scale
+    jacobians = {}
+    for p in parameters:
+        # a failed step is left out (one-sided from the other; none when both failed)
+        steps = [(jobs[(p.name, s)][0][p.name], ran[(p.name, s)]) for s in (-1.0, 1.0) if not ran[(p.name, s)][1]]
+        per_dof = {}
+        for d in settings.dofs:
+            column, _, scale = DOFS[d]
+            per_dof[d] = sensitivity_jacobian(found.values[p.name], model[d],
+                                              [(v, np.asarray(run["kinematics"][column], float) * scale)
+                                               for v, (run, _, _) in steps])
+        jacobians[p.name] = per_dof if all(v is not None for v in per_dof.values()) else None
+    return parameter_identifiability([p.name for p in parameters], found.values, {p.name: p.sd for p in parameters},
+                                     residuals, jacobians, settings.identifiable_within_sd)

@@ -6,12 +6,14 @@ noise), :func:`calibration_recovery` reports
 
 * the calibrated RMS per DOF against the measured kinematics as a multiple of the noise (a fit
   at the noise level gives ~1; the target is <= 1.2);
-* per parameter: true and calibrated value, error, and whether the data can identify it: the
-  sensitivity analysis must show that a +-1 sd step raises the objective by more than twice the
-  objective's own sampling scatter, ``sqrt(sum_d (w_d sigma_d)^2 / (2 n))`` for n frames of
-  Gaussian noise sigma_d (the SD of an RMS estimate of n residuals is ~ sigma / sqrt(2 n)).
-  Identifiable parameters should be recovered within ``tolerance``; the others are reported as
-  not identifiable, with their errors, and do not count against the recovery.
+* per parameter: true and calibrated value, error, and whether the data can identify it, as
+  the calibration's own linearised analysis (``identifiability.csv``,
+  :mod:`kneeflow.calibrate.identifiability`) decides: the 95 % half-width of the estimate,
+  correlations included, within the stated multiple of the parameter's sd. Identifiable
+  parameters should be recovered within ``tolerance``; the others are reported as not
+  identifiable, with their errors, and do not count against the recovery. The objective's rise
+  at +-1 sd (``sensitivity.csv``) is reported beside it: a one-at-a-time view that misses
+  parameters trading off against each other (the demo's PCLal and LCL).
 """
 
 from __future__ import annotations
@@ -50,36 +52,40 @@ def _true_value(name: str, entry: dict, truth: dict):
     return 0.0                                  # attachment offsets: the truth is not moved
 
 
-def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, truth: dict, tolerance: float = 0.02,
-                         rms_limit: float = 1.2) -> dict:
+def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiability: pd.DataFrame, truth: dict,
+                         tolerance: float = 0.02, rms_limit: float = 1.2) -> dict:
     """The recovery summary (see the module docstring)."""
     noise = truth["trial"]["noise"]
-    n = int(truth["trial"]["frames"])
     sigma = {d: (noise["rotation_deg"] if DOFS[d][1] == "deg" else noise["translation_mm"]) for d in calibrated["dofs"]}
-    weights = {d: float((calibrated.get("weights") or {}).get(d, 1.0)) for d in calibrated["dofs"]}
-    scatter = float(np.sqrt(sum((weights[d] * sigma[d]) ** 2 for d in sigma) / (2 * n)))
-    threshold = 2.0 * scatter
     fit = {}
     for d in calibrated["dofs"]:
         key = f"{d}_rms_{DOFS[d][1]}"
         rms = float(calibrated["rms"][key])
         fit[d] = {"rms": rms, "unit": DOFS[d][1], "noise": sigma[d], "ratio_to_noise": rms / sigma[d],
                   "within_limit": bool(rms / sigma[d] <= rms_limit)}
+    table = identifiability.set_index("parameter")
     parameters = {}
     for name, entry in calibrated["parameters"].items():
+        if name not in table.index:
+            raise InputError(None, f"identifiability.csv: {name}", "a row per calibrated parameter", "missing")
+        row = table.loc[name]
         true = _true_value(name, entry, truth)
         rows = sensitivity[(sensitivity["parameter"] == name) & (sensitivity["status"] == "ok")]
         moved = rows[np.abs(rows["value"] - float(entry["value"])) > 1e-12]
-        rises = [float(x) for x in moved["delta_objective"]]
-        identifiable = bool(rises) and min(rises) >= threshold
         error = None if true is None else float(entry["value"]) - true
         parameters[name] = {
             "true": true, "calibrated": float(entry["value"]), "nominal": float(entry["nominal"]),
-            "error": error, "identifiable": identifiable,
-            "objective_rise_at_1sd": rises, "sd": float(entry["sd"]),
+            "error": error, "identifiable": bool(row["identifiable"]),
+            "half_width_95": float(row["half_width_95"]), "standard_error": float(row["standard_error"]),
+            "standard_error_alone": float(row["standard_error_alone"]),
+            "strongest_correlation": None if pd.isna(row["strongest_correlation"]) else float(row["strongest_correlation"]),
+            "correlated_with": "" if pd.isna(row["correlated_with"]) else str(row["correlated_with"]),
+            "objective_rise_at_1sd": [float(x) for x in moved["delta_objective"]], "sd": float(entry["sd"]),
             "recovered": None if error is None else bool(abs(error) <= tolerance),
+            "error_within_half_width": None if error is None else bool(abs(error) <= float(row["half_width_95"])),
         }
     identified = {k: v for k, v in parameters.items() if v["identifiable"] and v["error"] is not None}
+    within = float(identifiability["within_sd"].iloc[0]) if "within_sd" in identifiability.columns else None
     return {
         "fit": fit,
         "fit_within_limit": all(v["within_limit"] for v in fit.values()),
@@ -89,21 +95,29 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, truth: dic
         "not_identifiable": sorted(set(parameters) - set(identified)),
         "identifiable_recovered": all(v["recovered"] for v in identified.values()) if identified else None,
         "tolerance": tolerance,
-        "identifiability_rule": (f"a +-1 sd step raises the objective by >= {threshold:.4g} (2 x the objective's "
-                                 f"sampling scatter {scatter:.4g} for {n} frames of the stated noise)"),
+        "identifiability_rule": ("the calibration's linearised 95 % half-width (Fisher information of the "
+                                 "+-1 sd runs, residual noise from the fit, correlations included) is at most "
+                                 f"{within if within is not None else 'calibration.identifiable_within_sd'} x "
+                                 "the parameter's sd (identifiability.csv)"),
     }
 
 
-def write_recovery(calibrated_yaml, sensitivity_csv, truth_json, out_json, tolerance: float = 0.02) -> dict:
-    """Read the three files, write the summary (with provenance) to ``out_json``; return it."""
+def write_recovery(calibrated_yaml, sensitivity_csv, identifiability_csv, truth_json, out_json,
+                   tolerance: float = 0.02) -> dict:
+    """Read the four files, write the summary (with provenance) to ``out_json``; return it."""
     calibrated = _read(calibrated_yaml, "calibrated parameters")
     sensitivity = _read(sensitivity_csv, "sensitivity table")
+    identifiability = _read(identifiability_csv, "identifiability table")
     truth = _read(truth_json, "true ligament properties")
     for key in ("parameters", "rms", "dofs"):
         if key not in (calibrated or {}):
             raise InputError(calibrated_yaml, key, "the calibration's calibrated.yaml", "missing")
-    summary = calibration_recovery(calibrated, sensitivity, truth, tolerance)
-    summary["provenance"] = provenance({"tolerance": tolerance}, {"calibrated": calibrated_yaml,
-                                                                  "sensitivity": sensitivity_csv, "truth": truth_json})
+    for column in ("parameter", "identifiable", "half_width_95"):
+        if column not in identifiability.columns:
+            raise InputError(identifiability_csv, column, "the calibration's identifiability.csv column", "missing")
+    summary = calibration_recovery(calibrated, sensitivity, identifiability, truth, tolerance)
+    summary["provenance"] = provenance({"tolerance": tolerance}, {
+        "calibrated": calibrated_yaml, "sensitivity": sensitivity_csv, "identifiability": identifiability_csv,
+        "truth": truth_json})
     write_json(out_json, summary)
     return summary

@@ -3,6 +3,8 @@
 * ``doe.csv``: one row per evaluation (phase design or refinement, parameters, objective, RMS per
   DOF, wall time, status and message of a failed point);
 * ``calibrated.yaml``: the best parameters with provenance (bounds, objective, RMS, evaluations);
+* ``identifiability.csv``: linearised standard errors, correlations and identifiability of the
+  parameters (:mod:`kneeflow.calibrate.identifiability`);
 * ``sensitivity.csv``: the change of each DOF's RMS and of peak contact and bundle forces at +-1 sd
   of each parameter;
 * ``kinematics.csv``: measured, initial (model values), calibrated, ACL- and PCL-deficient
@@ -34,7 +36,7 @@ from .parameters import parameter_space
 from .trial import TrialLoads, read_muscle_forces
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "batch", "seed", "workers", "dofs", "weights",
-                "frame_stride", "max_failed_fraction", "contact", "derived_meshes", "posture", "activation",
+                "frame_stride", "max_failed_fraction", "identifiable_within_sd", "contact", "derived_meshes", "posture", "activation",
                 "gravity", "equilibrium", "fe",
                 "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
@@ -61,6 +63,11 @@ def settings_from_config(section: dict) -> CalibrationSettings:
         if not 0 <= value < 1:
             raise InputError(None, "calibration.max_failed_fraction", "a fraction in [0, 1)", value)
         kwargs["max_failed_fraction"] = value
+    if "identifiable_within_sd" in section:
+        value = float(section["identifiable_within_sd"])
+        if not 0 < value <= 10:
+            raise InputError(None, "calibration.identifiable_within_sd", "a number in (0, 10]", value)
+        kwargs["identifiable_within_sd"] = value
     return CalibrationSettings(**kwargs)
 
 
@@ -190,6 +197,9 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
           "history_best_objective": result.history, "wall_s": wall,
           "frames": list(settings.frames), "warnings": read_warnings,
           "design_from_jobs": bool(design_chunks),
+          "identifiable": [r.parameter for r in result.identifiability.itertuples() if r.identifiable],
+          "not_identifiable": [r.parameter for r in result.identifiability.itertuples() if not r.identifiable],
+          "residual_sd": result.identifiability.attrs.get("residual_sd"),
           "design_wall_s_sum": float(sum(e.wall_s for e in result.evaluations if e.phase == "design")),
           "settings": to_jsonable({k: getattr(settings, k) for k in settings.__dataclass_fields__}),
           "provenance": calibrated["provenance"]}
@@ -197,6 +207,7 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
         doe.to_csv(tmp / "doe.csv", index=False, float_format="%.9g")
         (tmp / "calibrated.yaml").write_text(yaml.safe_dump(to_jsonable(calibrated), sort_keys=False))
         result.sensitivity.to_csv(tmp / "sensitivity.csv", index=False, float_format="%.6g")
+        result.identifiability.to_csv(tmp / "identifiability.csv", index=False, float_format="%.6g")
         result.kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         write_json(tmp / "qc.json", qc)
     return qc

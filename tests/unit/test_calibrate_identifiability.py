@@ -1,0 +1,73 @@
+"""Linearised identifiability (kneeflow.calibrate.identifiability) against analytic answers."""
+import numpy as np
+import pytest
+
+from kneeflow.calibrate.identifiability import Z_95, parameter_identifiability, sensitivity_jacobian
+
+N = 20
+SIGMA = 0.3
+
+
+def _residual(seed=0):
+    """n residuals with RMS exactly SIGMA * sqrt(1 - p / N) for p = 2 (so the estimate is SIGMA)."""
+    r = np.random.default_rng(seed).standard_normal(N)
+    return r / np.sqrt(np.mean(r ** 2)) * SIGMA * np.sqrt(1 - 2 / N)
+
+
+def test_orthogonal_effects_give_the_textbook_standard_errors():
+    a = np.ones(N) * 10.0                      # 10 mm per unit of a, every frame
+    b = np.linspace(-1, 1, N) * 5.0            # a ramp, orthogonal to the constant
+    table = parameter_identifiability(["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.01, "b": 0.01},
+                                      {"ap": _residual()}, {"a": {"ap": a}, "b": {"ap": b}}).set_index("parameter")
+    assert table.loc["a", "standard_error"] == pytest.approx(SIGMA / np.sqrt(a @ a), rel=1e-9)
+    assert table.loc["b", "standard_error"] == pytest.approx(SIGMA / np.sqrt(b @ b), rel=1e-9)
+    assert table.loc["a", "standard_error_alone"] == pytest.approx(table.loc["a", "standard_error"], rel=1e-9)
+    assert abs(table.loc["a", "strongest_correlation"]) < 1e-12
+    # a: 1.96 * 0.3 / 44.7 = 0.0131 > 0.01; b: 1.96 * 0.3 / 16.2 = 0.036
+    assert table.loc["a", "half_width_95"] == pytest.approx(Z_95 * SIGMA / np.sqrt(a @ a))
+    assert not table["identifiable"].any()
+    loose = parameter_identifiability(["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.01, "b": 0.01},
+                                      {"ap": _residual()}, {"a": {"ap": a}, "b": {"ap": b}}, within_sd=2.0)
+    assert loose.set_index("parameter")["identifiable"].to_dict() == {"a": True, "b": False}
+
+
+def test_parameters_that_trade_off_are_not_identifiable_though_each_alone_is():
+    a = np.linspace(0, 1, N) * 20.0
+    b = -2.0 * a + 1e-9 * np.arange(N)          # the same effect: only a combination is determined
+    table = parameter_identifiability(["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.02, "b": 0.02},
+                                      {"ap": _residual(1)}, {"a": {"ap": a}, "b": {"ap": b}}).set_index("parameter")
+    assert table.loc["a", "standard_error_alone"] * 1.96 < 0.02            # a one-at-a-time step sees it
+    assert table.loc["a", "standard_error"] > 100 * table.loc["a", "standard_error_alone"]
+    assert not table["identifiable"].any()
+    assert table.loc["a", "correlated_with"] == "b" and table.loc["a", "strongest_correlation"] > 0.99
+
+
+def test_two_dofs_each_weighted_by_its_own_residual_noise():
+    a_ap, a_ie = np.ones(N), np.ones(N) * 2.0
+    r_ap, r_ie = _residual(2) / SIGMA * 0.5, _residual(3) / SIGMA * 0.1     # sigma 0.5 mm, 0.1 deg (p = 2 below)
+    table = parameter_identifiability(["a", "c"], {"a": 0.0, "c": 0.0}, {"a": 1.0, "c": 1.0},
+                                      {"ap": r_ap, "ie": r_ie},
+                                      {"a": {"ap": a_ap, "ie": a_ie}, "c": {"ap": np.linspace(-1, 1, N), "ie": np.zeros(N)}})
+    # N = 40 observations, p = 2: sigma_d = RMS_d / sqrt(1 - 2/40)
+    s_ap = 0.5 * np.sqrt(1 - 2 / N) / np.sqrt(1 - 2 / (2 * N))
+    s_ie = 0.1 * np.sqrt(1 - 2 / N) / np.sqrt(1 - 2 / (2 * N))
+    fisher = N / s_ap ** 2 + 4 * N / s_ie ** 2
+    assert table.attrs["residual_sd"]["ap"] == pytest.approx(s_ap)
+    assert table.set_index("parameter").loc["a", "standard_error"] == pytest.approx(1 / np.sqrt(fisher), rel=1e-9)
+
+
+def test_a_parameter_without_a_usable_step_is_reported_not_estimable():
+    table = parameter_identifiability(["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 1.0, "b": 1.0},
+                                      {"ap": _residual()}, {"a": {"ap": np.ones(N)}, "b": None}).set_index("parameter")
+    assert not table.loc["b", "identifiable"] and np.isinf(table.loc["b", "standard_error"])
+    assert "no sensitivity step" in table.loc["b", "note"]
+    assert table.loc["a", "identifiable"]
+
+
+def test_sensitivity_jacobian_central_one_sided_and_unmoved():
+    base = np.array([1.0, 2.0])
+    plus, minus = base + np.array([0.2, 0.4]), base - np.array([0.2, 0.4])
+    np.testing.assert_allclose(sensitivity_jacobian(0.5, base, [(0.4, minus), (0.6, plus)]), [2.0, 4.0])
+    # the + step clipped onto the calibrated value (at the upper bound): one-sided from below
+    np.testing.assert_allclose(sensitivity_jacobian(0.5, base, [(0.4, minus), (0.5, base)]), [2.0, 4.0])
+    assert sensitivity_jacobian(0.5, base, [(0.5, base), (0.5, base)]) is None

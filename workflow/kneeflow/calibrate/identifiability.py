@@ -1,0 +1,99 @@
+"""Practical identifiability of calibrated parameters from the sensitivity runs (linearised).
+
+The calibration fits parameters theta to measured kinematics y_d(t) (DOF d: mm or deg). Near the
+optimum the model is linear in theta, m_d(t; theta) ~ m_d(t; theta*) + J_d(t) (theta - theta*),
+with the Jacobian J from the sensitivity runs at theta* +- 1 sd of each parameter (central
+differences; one-sided where a step is clipped at a bound). With residual noise sigma_d per DOF,
+estimated from the calibrated fit as sigma_d^2 = RSS_d / (n_d (1 - p / N)) (the usual nonlinear
+least-squares estimate, spread over the DOFs; N observations, p parameters), the Fisher
+information is F = sum_d J_d^T J_d / sigma_d^2 and the linearised covariance of the estimate
+C = F^-1 (Cramer-Rao; Bates & Watts 1988, *Nonlinear Regression Analysis*, ch. 2).
+
+A parameter is *identifiable* when its 95 % confidence half-width 1.96 sqrt(C_jj) is at most
+``within_sd`` times its literature standard deviation: the data narrow it to better than what is
+known beforehand. The one-at-a-time error 1 / sqrt(F_jj) (the others held) is reported beside it:
+where it is much smaller than sqrt(C_jj), the parameter trades off against another (the strongest
+correlation C_ij / sqrt(C_ii C_jj) and its partner are reported), which a +-1 sd step alone
+cannot show.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+Z_95 = 1.959963984540054     # two-sided 95 % normal quantile
+
+
+def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
+                         steps: list[tuple[float, np.ndarray]]) -> np.ndarray | None:
+    """d(model)/d(parameter) (observations,) from the runs ``steps`` [(value, model)] about the
+    calibrated (value, model): central difference over the two farthest-apart values, one-sided
+    when one step was clipped onto the calibrated value; None when no step moved the value."""
+    points = [(float(calibrated_value), np.asarray(calibrated, float))]
+    points += [(float(v), np.asarray(m, float)) for v, m in steps if m is not None]
+    values = np.array([v for v, _ in points])
+    low, high = int(np.argmin(values)), int(np.argmax(values))
+    if values[high] - values[low] <= 1e-12:
+        return None
+    return (points[high][1] - points[low][1]) / (values[high] - values[low])
+
+
+def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, residuals: dict,
+                              jacobians: dict, within_sd: float = 1.0) -> pd.DataFrame:
+    """The identifiability table (module docstring).
+
+    ``residuals``: DOF -> calibrated model minus measured (frames,), mm or deg; ``jacobians``:
+    parameter -> DOF -> d(model)/d(parameter) (frames,) or None (not estimable: no step moved it,
+    or a step failed). Returns one row per parameter: value, prior_sd, standard_error,
+    standard_error_alone, half_width_95, strongest_correlation, correlated_with, identifiable
+    (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF.
+    """
+    dofs = list(residuals)
+    n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
+    usable = [p for p in names if jacobians.get(p) is not None and all(jacobians[p].get(d) is not None for d in dofs)]
+    p = len(usable)
+    dof_factor = max(1.0 - p / n_obs, 1.0 / n_obs) if n_obs else 1.0
+    sigma = {d: max(float(np.sqrt(np.mean(np.square(residuals[d])) / dof_factor)), 1e-12) for d in dofs}
+    if p:
+        J = np.vstack([np.column_stack([np.asarray(jacobians[q][d], float) for q in usable]) / sigma[d]
+                       for d in dofs])
+        F = J.T @ J
+        C = np.linalg.pinv(F, rcond=1e-12, hermitian=True)
+        rank = int(np.linalg.matrix_rank(F, hermitian=True))
+    else:
+        F = C = np.zeros((0, 0))
+        rank = 0
+    rows = []
+    for name in names:
+        row = {"parameter": name, "value": float(values[name]), "prior_sd": float(prior_sd[name]),
+               "within_sd": float(within_sd)}
+        if name not in usable:
+            row.update(standard_error=np.inf, standard_error_alone=np.inf, half_width_95=np.inf,
+                       strongest_correlation=np.nan, correlated_with="", identifiable=False,
+                       note="no sensitivity step moved it or a step failed")
+            rows.append(row)
+            continue
+        j = usable.index(name)
+        variance = float(C[j, j]) if rank == p else np.inf
+        se = float(np.sqrt(variance)) if np.isfinite(variance) and variance > 0 else np.inf
+        alone = float(1.0 / np.sqrt(F[j, j])) if F[j, j] > 0 else np.inf
+        corr, partner = np.nan, ""
+        if p > 1:
+            # of the estimates (C) when F is invertible; else minus the cosine of the whitened
+            # effects (F), the same for two parameters, defined when they are exactly dependent
+            M, sign = (C, 1.0) if np.isfinite(se) else (F, -1.0)
+            scale = np.sqrt(np.clip(np.diag(M), 1e-300, None))
+            R = sign * M[j] / (scale[j] * scale)
+            R[j] = 0.0
+            k = int(np.argmax(np.abs(R)))
+            corr, partner = float(R[k]), usable[k]
+        half = Z_95 * se
+        row.update(standard_error=se, standard_error_alone=alone, half_width_95=half,
+                   strongest_correlation=corr, correlated_with=partner,
+                   identifiable=bool(half <= within_sd * float(prior_sd[name])),
+                   note="" if rank == p else "the parameters' effects are linearly dependent")
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    table.attrs["residual_sd"] = sigma
+    return table
