@@ -23,6 +23,7 @@ include: "rules/segment.smk"
 include: "rules/musculoskeletal.smk"
 include: "rules/knee.smk"
 include: "rules/calibrate.smk"
+include: "rules/predict.smk"
 
 
 rule all:

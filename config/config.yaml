@@ -61,3 +61,15 @@ calibration:                    # knee-extension calibration (subjects with a ca
     - {bundle: MCLs, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
     - {bundle: MCLd, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
     - {bundle: LCL, property: reference_strain, relative: [-0.06, 0.06], sd: 0.02}
+
+prediction:                     # load-controlled prediction (subjects with a prediction_trial)
+  time_step_s: 0.01             # 100 Hz
+  tuning_points: 20             # Latin hypercube of the two controllers' (kp, ki, kd)
+  seed: 0
+  min_flexion_deg: 20           # the weight-bearing window: from the first to the last time flexion reaches this
+  quadriceps_limits_n: [-1000, 6000]   # below 0: the hamstrings take the flexion actuator's output
+  rotation_limits_nm: [-30, 30]
+  target_lowpass_hz: 6          # the measured targets are low-passed (zero phase) before use
+  feed_forward: true            # computed-torque feed-forward of the quadriceps from the last step
+  contact: ef
+

@@ -67,6 +67,8 @@ def ms_inputs(wildcards):
 
 #: the demo's generated knee-extension measurement (rule demo_knee_extension)
 DEMO_KNEE_EXTENSION = "resources/demo/trials/knee_extension_kinematics.csv"
+#: the demo's generated lunge measurement (rule demo_lunge)
+DEMO_LUNGE = "resources/demo/trials/lunge_knee_kinematics.csv"
 
 
 def all_targets():
@@ -81,9 +83,16 @@ def all_targets():
                                   name=["kinematics.csv", "forces.csv", "qc.json"])
         if "calibration_trial" in SUBJECTS[sid]:
             targets += expand("results/{subject}/calibration/{name}", subject=sid,
-                              name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "kinematics.csv", "qc.json"])
+                              name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
+                                    "kinematics.csv", "qc.json"])
             if sid == "demo" and SUBJECTS[sid]["calibration_trial"] == DEMO_KNEE_EXTENSION:
                 targets.append("results/demo/calibration/validation.json")
+        if "prediction_trial" in SUBJECTS[sid]:
+            trial = SUBJECTS[sid]["prediction_trial"]
+            targets += expand("results/{subject}/prediction/{trial}/{name}", subject=sid, trial=trial,
+                              name=["gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json"])
+            if sid == "demo" and SUBJECTS[sid]["prediction_targets"] == DEMO_LUNGE:
+                targets.append("results/demo/prediction/lunge/validation.json")
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
                 targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)

@@ -95,3 +95,54 @@ rule demo_calibration_validation:
         "../envs/knee.yaml"
     script:
         "../workflow/scripts/demo_calibration_validation.py"
+
+
+rule demo_lunge:
+    # the demo's measured lunge knee kinematics: the truth knee (hidden properties) driven
+    # through the musculoskeletal stage's lunge (kneeflow.demo.lunge)
+    input:
+        generator=package_files("demo/lunge.py", "demo/knee_extension.py"),
+        knee="results/demo/knee/knee.osim",
+        ik="results/demo/ms/lunge/ik.csv",
+        id="results/demo/ms/lunge/id.csv",
+        muscle_forces="results/demo/ms/lunge/muscle_forces.csv",
+        coupling="resources/demo/truth/knee_extension_kinematics.csv",
+    output:
+        measured="resources/demo/trials/lunge_knee_kinematics.csv",
+        truth="resources/demo/truth/lunge_knee_kinematics.csv",
+        forces="resources/demo/truth/lunge_knee_forces.csv",
+        summary="resources/demo/truth/lunge.json",
+    params:
+        demo=config.get("demo", {}),
+        time_step_s=config.get("prediction", {}).get("time_step_s", 0.01),
+        min_flexion_deg=config.get("prediction", {}).get("min_flexion_deg", 20),
+    log:
+        "logs/demo/demo_lunge.log",
+    benchmark:
+        "benchmarks/results/demo/demo_lunge.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/demo_lunge.py"
+
+
+rule demo_prediction_validation:
+    # the demo lunge's prediction against the truth: the only prediction rule that reads it
+    input:
+        kinematics="results/demo/prediction/lunge/kinematics.csv",
+        forces="results/demo/prediction/lunge/forces.csv",
+        truth_kinematics="resources/demo/truth/lunge_knee_kinematics.csv",
+        truth_forces="resources/demo/truth/lunge_knee_forces.csv",
+    output:
+        report("results/demo/prediction/lunge/validation.json", category="Prediction",
+               caption="../workflow/report/prediction_validation.rst"),
+    log:
+        "logs/demo/demo_prediction_validation.log",
+    benchmark:
+        "benchmarks/results/demo/demo_prediction_validation.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/demo_prediction_validation.py"

@@ -131,3 +131,30 @@ properties:
       activation: {type: number, minimum: 0, maximum: 1, default: 0.02}
       gravity: {type: boolean, default: true}
       equilibrium: {type: object}
+  prediction:
+    type: object
+    additionalProperties: false
+    description: load-controlled prediction (kneeflow.predict; subjects with a prediction_trial)
+    properties:
+      time_step_s: {type: number, minimum: 0.0001, maximum: 0.1, default: 0.01}
+      tuning_points: {type: integer, minimum: 1, maximum: 1000, default: 20, description: "Latin hypercube of controller gains"}
+      seed: {type: integer, minimum: 0, default: 0}
+      min_flexion_deg: {type: number, minimum: 0, maximum: 120, default: 20, description: "the weight-bearing window starts and ends here"}
+      quadriceps_limits_n: {type: array, items: {type: number}, minItems: 2, maxItems: 2, description: "[lower, upper] N; below 0 the hamstrings"}
+      rotation_limits_nm: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+      quadriceps_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3, description: "[[kp], [ki], [kd]] bounds, N/rad ..."}
+      rotation_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3}
+      quadriceps_floor_n: {type: number, minimum: 0, maximum: 2000}
+      target_lowpass_hz: {type: number, minimum: 0, maximum: 50, default: 6, description: "0: the measured targets unfiltered"}
+      feed_forward: {type: boolean, default: true}
+      activation: {type: number, minimum: 0, maximum: 1}
+      damping_nm_s: {type: number, minimum: 0}
+      inertia_kgm2: {type: number, exclusiveMinimum: 0}
+      contact:
+        oneOf:
+          - {enum: [ef, fe]}
+          - {type: object, additionalProperties: {enum: [ef, fe, none]}}
+      fe: {type: object}
+      equilibrium: {type: object}
+      max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1}
+      workers: {type: integer, minimum: 1}

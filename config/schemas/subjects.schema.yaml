@@ -2,6 +2,8 @@ $schema: "https://json-schema.org/draft/2020-12/schema"
 title: one row of config/subjects.tsv
 type: object
 required: [subject_id, side, mass_kg, height_m]
+dependentRequired:
+  prediction_trial: [prediction_targets, prediction_loads]
 properties:
   subject_id: {type: string, pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$", description: "folder name under results/"}
   side: {enum: [right, left]}
@@ -18,3 +20,6 @@ properties:
   knee_model: {type: string, description: "an OpenSim-JAM .osim knee to calibrate instead of the assembled knee"}
   calibration_trial: {type: string, description: "measured knee-extension kinematics (.csv of Grood & Suntay columns or .sto of body transforms)"}
   calibration_loads: {type: string, description: "muscle_forces.csv of that trial, ms:<trial> (the musculoskeletal stage's), or none"}
+  prediction_trial: {type: string, pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$", description: "name of the predicted trial (results/<subject>/prediction/<name>/)"}
+  prediction_targets: {type: string, description: "measured knee kinematics to follow: a Grood & Suntay .csv, or ms:<trial> (its ik.csv: flexion only)"}
+  prediction_loads: {type: string, pattern: "^ms:", description: "ms:<trial>: the musculoskeletal stage's inverse dynamics and muscle forces of that trial"}

@@ -71,3 +71,12 @@ def test_sensitivity_jacobian_central_one_sided_and_unmoved():
     # the + step clipped onto the calibrated value (at the upper bound): one-sided from below
     np.testing.assert_allclose(sensitivity_jacobian(0.5, base, [(0.4, minus), (0.5, base)]), [2.0, 4.0])
     assert sensitivity_jacobian(0.5, base, [(0.5, base), (0.5, base)]) is None
+
+
+def test_a_parameter_without_effect_leaves_the_others_estimable():
+    a = np.ones(N) * 10.0
+    table = parameter_identifiability(["a", "slack"], {"a": 0.0, "slack": 0.0}, {"a": 0.01, "slack": 0.01},
+                                      {"ap": _residual()}, {"a": {"ap": a}, "slack": {"ap": np.zeros(N)}})
+    table = table.set_index("parameter")
+    assert np.isinf(table.loc["slack", "standard_error"]) and not table.loc["slack", "identifiable"]
+    assert table.loc["a", "standard_error"] == pytest.approx(SIGMA / np.sqrt(a @ a), rel=1e-9)

@@ -168,9 +168,9 @@ def test_knee_truth_ranges(trials, model):
     lu = read_storage(out / "truth/lunge_coordinates.sto")
     k = np.degrees(lu.column("knee_flex_r"))
     assert k[0] == pytest.approx(0, abs=1e-9) and k[-1] == pytest.approx(0, abs=1e-9)
-    assert k.max() == pytest.approx(LUNGE["knee_flex_r_deg"], abs=0.5) and 85 <= k.max() <= 100
+    assert k.max() == pytest.approx(LUNGE["knee_flex_r_deg"], abs=0.5) and 55 <= k.max() <= 100
     assert np.degrees(lu.column("ankle_flex_r")).max() == pytest.approx(LUNGE["ankle_flex_r_deg"][1], abs=0.5)
-    assert np.degrees(lu.column("knee_flex_l")).max() > 60                # the rear knee bends too
+    assert np.degrees(lu.column("knee_flex_l")).max() > 45                # the rear knee bends too
     # the trial starts and ends at rest (held still for the first and last quarter second)
     assert np.ptp(k[:25]) == pytest.approx(0, abs=1e-9) and np.ptp(k[-25:]) == pytest.approx(0, abs=1e-9)
     for c in model.coordinate_names:                  # inverse kinematics keeps coordinates in range

@@ -59,11 +59,15 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
         J = np.vstack([np.column_stack([np.asarray(jacobians[q][d], float) for q in usable]) / sigma[d]
                        for d in dofs])
         F = J.T @ J
-        C = np.linalg.pinv(F, rcond=1e-12, hermitian=True)
-        rank = int(np.linalg.matrix_rank(F, hermitian=True))
+        # null directions of F (combinations the data do not see); a parameter with a component
+        # along one has an infinite variance, the others the pseudo-inverse's
+        values_, vectors = np.linalg.eigh(F)
+        null = vectors[:, values_ <= 1e-10 * max(values_.max(), 1e-300)]
+        unseen = np.abs(null).max(axis=1) > 1e-6 if null.size else np.zeros(p, bool)
+        C = np.linalg.pinv(F, rcond=1e-10, hermitian=True)
     else:
         F = C = np.zeros((0, 0))
-        rank = 0
+        unseen = np.zeros(0, bool)
     rows = []
     for name in names:
         row = {"parameter": name, "value": float(values[name]), "prior_sd": float(prior_sd[name]),
@@ -75,7 +79,7 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
             rows.append(row)
             continue
         j = usable.index(name)
-        variance = float(C[j, j]) if rank == p else np.inf
+        variance = np.inf if unseen[j] else float(C[j, j])
         se = float(np.sqrt(variance)) if np.isfinite(variance) and variance > 0 else np.inf
         alone = float(1.0 / np.sqrt(F[j, j])) if F[j, j] > 0 else np.inf
         corr, partner = np.nan, ""
@@ -92,7 +96,7 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
         row.update(standard_error=se, standard_error_alone=alone, half_width_95=half,
                    strongest_correlation=corr, correlated_with=partner,
                    identifiable=bool(half <= within_sd * float(prior_sd[name])),
-                   note="" if rank == p else "the parameters' effects are linearly dependent")
+                   note="its effect is a combination of the others' (or none)" if unseen[j] else "")
         rows.append(row)
     table = pd.DataFrame(rows)
     table.attrs["residual_sd"] = sigma

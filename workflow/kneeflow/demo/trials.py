@@ -6,7 +6,7 @@
     knee_extension.trc                 seated right knee extension, 90 -> 0 -> 90 deg in 4 s
     knee_extension_truth.sto           its true coordinates (radians / metres)
     lunge.trc                          stationary lunge (split squat), right leg in front, right knee
-                                       0 -> 90 -> 0 deg in 3 s, both feet on the floor
+                                       0 -> 60 -> 0 deg in 3 s, both feet on the floor
     lunge_grf.mot                      ground reactions of two force plates, right foot (ground_force_*)
                                        and left foot (1_ground_force_*), OpenSim GRF columns
     lunge_external_loads.xml           OpenSim 4 ExternalLoads (version 40000) applying them to calcn_r
@@ -53,8 +53,8 @@ _STA_BODIES = {"femur_r": (2.0e-3, 5.0e-3), "patella_r": (2.0e-3, 5.0e-3), "tibi
 #: The stationary lunge (angles in degrees, (start, depth) pairs ramped by the lunge profile s(t)).
 LUNGE = {
     "duration_s": 3.0, "hold_s": 0.25, "descent_s": 1.1, "bottom_s": 0.3,
-    "knee_flex_r_deg": 90.0,                 # front knee 0 -> 90 deg
-    "ankle_flex_r_deg": (-26.0, 18.0),       # front shank inclined back (upright split stance) -> forward
+    "knee_flex_r_deg": 60.0,                 # front knee 0 -> 60 deg (the demo knee: see the note below LUNGE)
+    "ankle_flex_r_deg": (-26.0, 5.0),        # front shank inclined back (upright split stance) -> forward
     "pelvis_tilt_deg": (-5.0, -5.0),         # negative = anterior tilt
     "lumbar_ext_deg": (0.0, 0.0),            # negative = flexion
     "step_m": 0.85,                          # rear foot behind the front one (at 1.75 m stature)
@@ -62,6 +62,10 @@ LUNGE = {
     "front_cop_fraction": 0.45,              # nominal front-foot CoP along heel -> toe (COM z target)
     "cop_box_m": (0.025, 0.018),             # CoP bounds, +- x (rear foot) and +- z (both feet)
 }
+# Depth 60 deg (was 90): the demo's assembled TKR knee loses its patellofemoral mechanics above
+# ~75 deg under load (the quadriceps' flexion moment arm falls from 4.1 cm at 60 deg to 1.5 cm at
+# 90 deg and the equilibrium stops converging at 80 deg with 1.2 kN of quadriceps; DM.osim keeps
+# 2.9 cm), so a deeper weight-bearing lunge cannot be simulated on it (open, knee-model issue)
 
 
 # ---------------------------------------------------------------------------------------------

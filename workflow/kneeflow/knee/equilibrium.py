@@ -66,7 +66,8 @@ class KneeLoads:
     muscle name -> activation (0-1) for a rigid-tendon force from the model's curves (both may be
     given; tension wins). ``tibia_force_n``/``tibia_moment_nm``: a wrench on the tibia, in the
     femoral GS frame, the force applied at the tibial GS frame origin. ``gravity``: body weights on.
-    ``generalized_n``: extra generalized forces by coordinate name (N or N m).
+    ``generalized_n``: extra generalized forces by coordinate name (N or N m). ``gs_loads``: loads
+    on Grood & Suntay coordinates (:class:`GSLoad`).
     """
 
     muscle_tension_n: dict[str, float] = field(default_factory=dict)
@@ -75,6 +76,24 @@ class KneeLoads:
     tibia_moment_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
     gravity: bool = True
     generalized_n: dict[str, float] = field(default_factory=dict)
+    gs_loads: dict[str, "GSLoad"] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GSLoad:
+    """A load on one Grood & Suntay coordinate v (a ``KneeModel.grood_suntay`` column, e.g.
+    ``tf_internal_rotation_rad``): potential U = k (v - target)^2 / 2 - c v, i.e. the generalized
+    force c - k (v - target) on v (N m per rad or N per m). A stiff spring prescribes v (its
+    reaction is the force); a controller's proportional term acts through k (implicit in the
+    quasi-static solve) and its other terms through c."""
+
+    stiffness: float = 0.0
+    target: float = 0.0
+    constant: float = 0.0
+
+    def force(self, value: float) -> float:
+        """The generalized force on v at ``value``."""
+        return self.constant - self.stiffness * (value - self.target)
 
 
 @dataclass
@@ -97,6 +116,9 @@ class EquilibriumSettings:
     slack_carry_rad: float = np.deg2rad(5.0) # ... for at most this much flexion since their own freeze
     max_path_updates: int = 12              # refreezes for distance per solve (the convergence check always refreezes)
     retry_toggled_geometric: bool = True    # a stalled solve is retried once with geometric_stiffness toggled
+    residual_fallback: bool = False         # where no damped Newton step is accepted, a step on |g| alone
+    retry_fresh: bool = False               # a failed warm-started solve is retried from paths frozen at q0
+    merit: str = "energy"                   # "energy": steps judged by the potential first; "residual": by |g| only
     geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
     hessian_reuse_rad: float = np.deg2rad(3.0)  # reuse the paths' d2L/dq2 over this much flexion
     _retried: bool = False                  # internal: the toggled retry is running
@@ -349,6 +371,15 @@ class _Evaluator:
                 self.reference_tibia = rel[0]
             energy -= float(f_ext @ (rel[0, :3, 3] - self.reference_tibia[:3, 3]))
             energy -= float(m_ext @ _rotation_vector(rel[0, :3, :3] @ self.reference_tibia[:3, :3].T))
+        if self.loads.gs_loads:
+            gs = knee.grood_suntay(poses)
+            for name, load in self.loads.gs_loads.items():
+                v = gs[name]
+                dv = (v[1::2] - v[2::2]) / (2 * h)
+                g -= load.force(float(v[0])) * dv
+                energy += 0.5 * load.stiffness * float(v[0] - load.target) ** 2 - load.constant * float(v[0])
+                if tangent and load.stiffness:
+                    K += load.stiffness * np.outer(dv, dv)
         for name, value in self.loads.generalized_n.items():
             if name not in self.index:       # the prescribed flexion's: see flexion_generalized_force
                 continue
@@ -472,8 +503,35 @@ def flexion_generalized_force(knee: KneeModel, flexion_rad: float, q: np.ndarray
         W = dT[:3, :3] @ rel[0, :3, :3].T
         w = np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2
         force += float(dT[:3, 3] @ f_ext + w @ m_ext)
+    for name, load in loads.gs_loads.items():
+        v = knee.grood_suntay(poses)[name]
+        force += load.force(float(v[0])) * float(v[1] - v[2]) / (2 * h)
     force += float(loads.generalized_n.get(knee.flexion, 0.0))
     return force
+
+
+def _residual_step(ev: "_Evaluator", q: np.ndarray, g: np.ndarray, K: np.ndarray, limit: np.ndarray):
+    """A step lowering the scaled residual norm |S g| (Levenberg-Marquardt on the linearised
+    residual g + K dq, damping from small to large; Nielsen's diagonal scaling), or None."""
+    S = np.where(ev.rotational, 1.0 / ev.settings.characteristic_length_m, 1.0)
+    J = K * S[:, None]
+    JTJ = J.T @ J
+    rhs = J.T @ (S * g)
+    D = np.diag(np.maximum(np.diag(JTJ), 1e-12 * max(np.diag(JTJ).max(), 1e-30)))
+    norm = ev.scaled_norm(g)
+    for mu in 10.0 ** np.arange(-8, 5, 2):
+        try:
+            step = -np.linalg.solve(JTJ + mu * D, rhs)
+        except np.linalg.LinAlgError:
+            continue
+        scale = np.max(np.abs(step) / limit)
+        if scale > 1:
+            step /= scale
+        for fraction in (1.0, 0.3):
+            g_new, K_new, state_new = ev.evaluate(q + fraction * step)
+            if ev.scaled_norm(g_new) < norm:
+                return fraction * step, g_new, K_new, state_new
+    return None
 
 
 def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None = None,
@@ -524,6 +582,9 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         g, K, state = ev.evaluate(q)
         if inherited and ev.observed_defect is None:
             ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
+    if settings.merit not in ("energy", "residual"):
+        raise ValueError(f"merit must be 'energy' or 'residual', got {settings.merit!r}")
+    residual_mode = settings.merit == "residual"
 
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
@@ -541,7 +602,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                 floor[sel] = 1e-3 * max(diag[sel].max(), 1e-9)
         D = np.diag(np.maximum(diag, floor))
         accepted = False
-        for _ in range(16):
+        for _ in range(0 if residual_mode else 16):
             try:
                 step = -np.linalg.solve(K + mu * D, g)
             except np.linalg.LinAlgError:
@@ -589,6 +650,17 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             nu *= 2
             if mu > 1e12:
                 break
+        if not accepted and (settings.residual_fallback or residual_mode):
+            # no damped Newton step lowers the potential or the residual: where the forces are
+            # not the potential's gradient (elastic-foundation forces along the casting normals
+            # on a faceted target) the potential can be stationary with a residual left; then a
+            # Levenberg-Marquardt step on the residual norm itself (Gauss-Newton on g, scaled)
+            # (and from then on in this solve: the potential is no guide here)
+            found = _residual_step(ev, q, g, K, limit)
+            if found is not None:
+                dq, g, K, state = found
+                q = q + dq
+                accepted = residual_mode = True
         if not accepted:
             if ev.fresh(q):
                 break
@@ -602,6 +674,16 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
     state.path_defect = ev.observed_defect if ev.observed_defect is not None else path_defect
     state.frozen_paths = ev.frozen_paths + (((ev._hessian_flexion, ev._hessians),) if ev._hessians is not None
                                             else (None,)) if ev.frozen_paths is not None else None
+    if not state.converged and frozen_paths is not None and settings.retry_fresh:
+        # inherited paths (and their defect correction) can lead a solve along a soft mode to a
+        # far point: retry from q0 with paths frozen there
+        retry = solve_equilibrium(knee, flexion_rad, q0, loads, settings, raise_on_failure=False)
+        retry.path_updates += state.path_updates
+        if retry.converged or np.max(np.abs(retry.residual)) < np.max(np.abs(state.residual)):
+            state = retry
+            g = state.residual
+        if state.converged:
+            return state
     if not state.converged and settings.retry_toggled_geometric and not settings._retried:
         # the geometric term holds a patella pulled by straight muscles but can slow a solve where
         # wrapping paths dominate: retry once with it toggled

@@ -23,7 +23,10 @@ Model (the knee model of DESIGN.md: femur fixed, tibia and patella six degrees o
   musculoskeletal stage, computed with the generic model's moment arms; the knee model's are its
   own, so near extension the trial's loads can leave an extending moment no quadriceps tension
   can hold (set the lower limit to 0 for quadriceps only). The internal-external PID
-  applies a torque on the tibia about the femoral Grood & Suntay Y axis (internal positive).
+  applies a torque on the Grood & Suntay internal rotation (the generalized force on that
+  coordinate, internal positive), implicitly within each step's solve (the rotation has no
+  inertia here: :mod:`.controllers`), so the tibia is held by the controller's stiffness about
+  the target rather than left to the joint's own, small, rotational stiffness under load.
   Both saturate at limits from config (:class:`ControllerSettings`).
 """
 
@@ -36,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..knee.equilibrium import (EquilibriumError, EquilibriumSettings, KneeLoads, KneeState,
+from ..knee.equilibrium import (EquilibriumError, EquilibriumSettings, GSLoad, KneeLoads, KneeState,
                                 flexion_generalized_force, solve_equilibrium)
 from ..knee.simulate import settle
 from .controllers import PIDController, PIDGains
@@ -47,6 +50,11 @@ QUADRICEPS_PREFIXES = ("vasmed", "vaslat", "vasint", "recfem")
 HAMSTRING_PREFIXES = ("semimem", "semiten", "bflh", "bfsh")
 #: quadriceps tension kept when the flexion actuator asks for the hamstrings (N, total)
 QUADRICEPS_FLOOR_N = 100.0
+#: the Grood & Suntay coordinate the rotation controller acts on
+IE_COORDINATE = "tf_internal_rotation_rad"
+#: stiffness (N m/rad) of the spring holding the measured rotation while the start is settled
+#: (its reaction is the controller's initial torque): 1 deg per 17 N m
+START_ROTATION_STIFFNESS_NM_RAD = 1000.0
 
 
 @dataclass
@@ -57,12 +65,14 @@ class ControllerSettings:
 
     quadriceps_gains: PIDGains = field(default_factory=lambda: PIDGains(3000.0, 3000.0, 100.0))
     quadriceps_limits_n: tuple[float, float] = (-1000.0, 6000.0)   # below 0: hamstrings (see module)
-    rotation_gains: PIDGains = field(default_factory=lambda: PIDGains(30.0, 60.0, 0.5))
+    rotation_gains: PIDGains = field(default_factory=lambda: PIDGains(300.0, 1000.0, 1.0))
     rotation_limits_nm: tuple[float, float] = (-15.0, 15.0)
     quadriceps: dict[str, float] | None = None       # muscle -> share (sum 1); None: by max isometric force
     inertia_kgm2: float | None = None                # None: flexion_inertia(knee)
     damping_nm_s: float = 0.0
     derivative_filter_s: float = 0.02
+    quadriceps_floor_n: float = QUADRICEPS_FLOOR_N   # quadriceps tone kept when the output asks for hamstrings
+    feed_forward: bool = True                        # computed-torque feed-forward of the quadriceps (see loop)
 
 
 def quadriceps_shares(knee, prefixes=QUADRICEPS_PREFIXES) -> dict[str, float]:
@@ -150,7 +160,7 @@ def _blend(knee, loads: KneeLoads, factor: float) -> KneeLoads:
                    tibia_moment_nm=factor * np.asarray(loads.tibia_moment_nm, float))
 
 
-def _with_quadriceps(loads: KneeLoads, shares: dict, tension_n: float, flexor_shares: dict | None = None,
+def with_quadriceps(loads: KneeLoads, shares: dict, tension_n: float, flexor_shares: dict | None = None,
                      floor_n: float = QUADRICEPS_FLOOR_N) -> KneeLoads:
     """``loads`` with the flexion actuator's output ``tension_n`` on the quadriceps; below
     ``floor_n`` (with ``flexor_shares``) the quadriceps stay at the floor (muscle tone that holds
@@ -165,29 +175,41 @@ def _with_quadriceps(loads: KneeLoads, shares: dict, tension_n: float, flexor_sh
     return replace(loads, muscle_tension_n=tension)
 
 
-def _loaded_start(knee, flexion_rad: float, loads: KneeLoads, shares: dict, flexor_shares, limits: tuple,
-                  equilibrium: EquilibriumSettings, probe_n: float = 300.0) -> tuple[KneeState, float]:
+def loaded_start(knee, flexion_rad: float, loads: KneeLoads, shares: dict, flexor_shares, limits: tuple,
+                  equilibrium: EquilibriumSettings, probe_n: float = 300.0,
+                  floor_n: float = QUADRICEPS_FLOOR_N,
+                  rotation_rad: float | None = None) -> tuple[KneeState, float, float, float]:
     """The secondary equilibrium at the first flexion under the first loads, and the quadriceps
     tension that balances the flexion moment there (the controller's feed-forward bias, so that
     the simulation starts at rest rather than with a fall): reached from the default pose under a
     uniform low activation (:data:`SETTLE_ACTIVATION`; at ~2 % a lightly held patella stalls
     Newton), the trial's loads then blended in by quarters with the quadriceps at ``probe_n``
     (a weight-bearing load at once is too far from the unloaded pose), the balancing tension
-    estimated linearly from the flexion moments at ``probe_n`` and twice it."""
+    estimated linearly from the flexion moments at ``probe_n`` and twice it. With ``rotation_rad``
+    the tibial rotation is held there by a stiff spring (:data:`START_ROTATION_STIFFNESS_NM_RAD`)
+    whose reaction is returned as the rotation controller's initial torque (else 0). Returns the
+    state, the quadriceps bias, that torque and dQ/dT, the flexion moment's change per newton of
+    quadriceps tension (N m/N, negative; -0.04 if the probes do not show it)."""
+    if rotation_rad is not None:
+        loads = replace(loads, gs_loads={**loads.gs_loads, IE_COORDINATE: GSLoad(START_ROTATION_STIFFNESS_NM_RAD,
+                                                                                 float(rotation_rad))})
     state = settle(knee, flexion_rad, _blend(knee, loads, 0.0), equilibrium)
     for factor in (0.25, 0.5, 0.75, 1.0):
         state = solve_equilibrium(knee, flexion_rad, state.q,
-                                  _with_quadriceps(_blend(knee, loads, factor), shares, probe_n),
+                                  with_quadriceps(_blend(knee, loads, factor), shares, probe_n),
                                   equilibrium, frozen_paths=state.frozen_paths)
     moments = []
     for tension in (probe_n, 2 * probe_n):
-        probe_loads = _with_quadriceps(loads, shares, tension, flexor_shares)
+        probe_loads = with_quadriceps(loads, shares, tension, flexor_shares, floor_n)
         probe = solve_equilibrium(knee, flexion_rad, state.q, probe_loads, equilibrium, frozen_paths=state.frozen_paths)
         moments.append(flexion_generalized_force(knee, flexion_rad, probe.q, probe_loads, equilibrium))
     slope = (moments[1] - moments[0]) / probe_n
     bias = float(np.clip(probe_n - moments[0] / slope, *limits)) if slope < 0 else probe_n
-    start_loads = _with_quadriceps(loads, shares, bias, flexor_shares)
-    return solve_equilibrium(knee, flexion_rad, state.q, start_loads, equilibrium, frozen_paths=state.frozen_paths), bias
+    start_loads = with_quadriceps(loads, shares, bias, flexor_shares, floor_n)
+    state = solve_equilibrium(knee, flexion_rad, state.q, start_loads, equilibrium, frozen_paths=state.frozen_paths)
+    torque = (start_loads.gs_loads[IE_COORDINATE].force(internal_rotation(knee, state))
+              if rotation_rad is not None else 0.0)
+    return state, bias, torque, (slope if slope < 0 else -0.04)
 
 
 def _interpolated(a: KneeLoads, b: KneeLoads, w: float) -> KneeLoads:
@@ -201,7 +223,7 @@ def _interpolated(a: KneeLoads, b: KneeLoads, w: float) -> KneeLoads:
                    tibia_moment_nm=(1 - w) * np.asarray(a.tibia_moment_nm, float) + w * np.asarray(b.tibia_moment_nm, float))
 
 
-def _step_equilibrium(knee, previous: KneeState, previous_loads: KneeLoads, flexion_rad: float, loads: KneeLoads,
+def step_equilibrium(knee, previous: KneeState, previous_loads: KneeLoads, flexion_rad: float, loads: KneeLoads,
                       equilibrium: EquilibriumSettings) -> KneeState:
     """The secondary equilibrium at this step from the last one; when the direct solve fails,
     by continuation: flexion and loads moved from the last step's in four sub-steps."""
@@ -212,11 +234,26 @@ def _step_equilibrium(knee, previous: KneeState, previous_loads: KneeLoads, flex
         for w in (0.25, 0.5, 0.75, 1.0):
             theta = (1 - w) * previous.flexion_rad + w * flexion_rad
             state = solve_equilibrium(knee, theta, state.q, _interpolated(previous_loads, loads, w), equilibrium,
-                                      frozen_paths=state.frozen_paths)
+                                      frozen_paths=state.frozen_paths, raise_on_failure=False)
+            if not state.converged and not _within(knee, state.residual, STALL_TOLERANCES):
+                raise EquilibriumError(f"knee equilibrium did not converge at flexion {np.rad2deg(theta):.2f} deg "
+                                       f"(continuation): largest residual {np.abs(state.residual).max():.4g}",
+                                       state.residual, state.q)
         return state
 
 
-def _internal_rotation(knee, state: KneeState) -> float:
+#: a stalled secondary solve (Newton at a kink of the contact force: a casting triangle entering
+#: contact) is accepted when its residual is within these, ~0.3 % of weight-bearing loads; such
+#: steps are counted in the result (``stalled``) and their residuals reported, never hidden
+STALL_TOLERANCES = {"force_n": 5.0, "moment_nm": 0.5}
+
+
+def _within(knee, residual: np.ndarray, tolerances: dict) -> bool:
+    rotational = np.array([knee.osim.coordinates[c].motion_type == "rotational" for c in knee.secondary])
+    return bool(np.all(np.abs(residual) <= np.where(rotational, tolerances["moment_nm"], tolerances["force_n"])))
+
+
+def internal_rotation(knee, state: KneeState) -> float:
     return float(knee.grood_suntay({b: T[None] for b, T in state.poses.items()})["tf_internal_rotation_rad"][0])
 
 
@@ -241,32 +278,59 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
     shares = settings.quadriceps or quadriceps_shares(knee)
     flexor_shares = quadriceps_shares(knee, HAMSTRING_PREFIXES) if settings.quadriceps_limits_n[0] < 0 else None
     inertia = settings.inertia_kgm2 or flexion_inertia(knee, target[0])
+    # the targets are smooth measured trajectories: derivatives on the error (controllers module)
     quad_pid = PIDController(settings.quadriceps_gains, reverse=True, lower=settings.quadriceps_limits_n[0],
-                             upper=settings.quadriceps_limits_n[1], derivative_filter_s=settings.derivative_filter_s)
+                             upper=settings.quadriceps_limits_n[1], derivative_filter_s=settings.derivative_filter_s,
+                             derivative_on="error")
     ie_pid = PIDController(settings.rotation_gains, lower=settings.rotation_limits_nm[0],
-                           upper=settings.rotation_limits_nm[1], derivative_filter_s=settings.derivative_filter_s)
+                           upper=settings.rotation_limits_nm[1], derivative_filter_s=settings.derivative_filter_s,
+                           derivative_on="error")
     rows = {k: np.zeros(n) for k in ("flexion", "rate", "ie", "quad", "quad_sat", "torque", "torque_sat", "moment")}
     states, seconds = [], []
     theta, omega = float(target[0]), float(initial_flexion_rate_rad_s)
+    target_acceleration = np.gradient(np.gradient(target, time_s), time_s)
+    miss = 0.0                                     # the feed-forward's last miss (N m)
     # start at rest: the loaded equilibrium at the first flexion and the balancing quadriceps tension
-    first, quad_pid.bias = _loaded_start(knee, theta, loads_at(float(time_s[0])), shares, flexor_shares,
-                                         settings.quadriceps_limits_n, equilibrium)
-    previous, previous_loads, ie_now = first, None, _internal_rotation(knee, first)
+    first, quad_pid.bias, ie_pid.bias, moment_per_newton = loaded_start(
+        knee, theta, loads_at(float(time_s[0])), shares, flexor_shares, settings.quadriceps_limits_n, equilibrium,
+        floor_n=settings.quadriceps_floor_n, rotation_rad=float(target_ie[0]) if track_ie else None)
+    ie_pid.bias = float(np.clip(ie_pid.bias, *settings.rotation_limits_nm))
+    previous, previous_loads, ie_now = first, None, internal_rotation(knee, first)
     for k, t in enumerate(time_s):
         start = time.perf_counter()
         dt = time_s[1] - time_s[0] if k == 0 else t - time_s[k - 1]
-        quad, quad_sat = quad_pid.update(target[k], theta, dt)
-        torque, torque_sat = ie_pid.update(target_ie[k], ie_now, dt) if track_ie else (0.0, False)
         base = loads_at(float(t))
-        loads = replace(_with_quadriceps(base, shares, quad, flexor_shares),
-                        tibia_moment_nm=np.asarray(base.tibia_moment_nm, float) + np.array([0.0, torque, 0.0]))
+        if settings.feed_forward and k > 0:
+            # the tension that gives the target's acceleration, linearised about the last step:
+            # the flexion moment of its (solved) state under this step's loads at the last
+            # tension, plus dQ/dT times the change (computed torque; the PID corrects what the
+            # linearisation misses). The moment's change with flexion over the step (passive
+            # stiffness) is not in it: the last step's miss of the linearised moment is added
+            # (a one-step disturbance estimate), else the knee lags steadily behind a moving target
+            last = with_quadriceps(base, shares, rows["quad"][k - 1], flexor_shares, settings.quadriceps_floor_n)
+            predicted = flexion_generalized_force(knee, previous.flexion_rad, previous.q, last, equilibrium) + miss
+            wanted = inertia * target_acceleration[k] + settings.damping_nm_s * omega
+            quad_pid.bias = rows["quad"][k - 1] + (wanted - predicted) / moment_per_newton
+        quad, quad_sat = quad_pid.update(target[k], theta, dt)
+        loads = with_quadriceps(base, shares, quad, flexor_shares, settings.quadriceps_floor_n)
+        if track_ie:                                 # the rotation controller as a spring in this step's solve
+            stiffness, constant = ie_pid.implicit(dt)
+            loads = replace(loads, gs_loads={**loads.gs_loads, IE_COORDINATE: GSLoad(stiffness, target_ie[k], constant)})
         try:
-            state = _step_equilibrium(knee, previous, previous_loads or loads, theta, loads, equilibrium)
+            state = step_equilibrium(knee, previous, previous_loads or loads, theta, loads, equilibrium)
+            torque, torque_sat = 0.0, False
+            if track_ie:
+                torque, torque_sat = ie_pid.commit(target_ie[k], internal_rotation(knee, state), dt)
+                if torque_sat:                       # at its limit: a constant torque, solved again
+                    loads = replace(loads, gs_loads={**loads.gs_loads, IE_COORDINATE: GSLoad(constant=torque)})
+                    state = step_equilibrium(knee, state, loads, theta, loads, equilibrium)
         except EquilibriumError as exc:
             raise EquilibriumError(f"load-controlled step at t = {t:.3f} s (flexion {np.rad2deg(theta):.1f} deg, "
                                    f"quadriceps {quad:.0f} N): {exc}", exc.residual, exc.q) from None
         moment = flexion_generalized_force(knee, theta, state.q, loads, equilibrium)
-        ie_now = _internal_rotation(knee, state)
+        if settings.feed_forward and k > 0:
+            miss = moment - (predicted + moment_per_newton * (quad - rows["quad"][k - 1]))
+        ie_now = internal_rotation(knee, state)
         for key, value in (("flexion", theta), ("rate", omega), ("ie", ie_now), ("quad", quad),
                            ("quad_sat", quad_sat), ("torque", torque), ("torque_sat", torque_sat), ("moment", moment)):
             rows[key][k] = value

@@ -29,15 +29,16 @@ from ..knee.equilibrium import EquilibriumError, EquilibriumSettings
 from ..knee.spec import cached_knee, knee_spec_from_config
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
 from .controllers import PIDGains
-from .load_controlled import ControllerSettings, LoadControlledResult, simulate_load_controlled
-from .trial import Targets, TrialLoads, distal_inertia_from_model, read_targets, read_trial_loads
+from .load_controlled import QUADRICEPS_FLOOR_N, ControllerSettings, LoadControlledResult, simulate_load_controlled
+from .trial import (Targets, TrialLoads, distal_inertia_from_model, loads_with_inertia, lowpass_targets, read_targets,
+                    read_trial_loads)
 
 log = logging.getLogger("kneeflow.predict")
 
 SECTION_KEYS = {"time_step_s", "tuning_points", "seed", "quadriceps_limits_n", "rotation_limits_nm",
                 "quadriceps_gain_bounds", "rotation_gain_bounds", "activation", "contact", "fe", "equilibrium",
                 "damping_nm_s", "workers", "max_failed_fraction", "inertia_kgm2",
-                "min_flexion_deg"}
+                "min_flexion_deg", "quadriceps_floor_n", "target_lowpass_hz", "feed_forward"}
 #: default gain bounds: (kp, ki, kd) ranges of the quadriceps (N/rad, N/(rad s), N s/rad) and of
 #: the rotation torque (N m/rad, ...), spanning one decade around hand-tuned values on DM
 QUADRICEPS_GAIN_BOUNDS = [[1000.0, 10000.0], [500.0, 10000.0], [0.0, 300.0]]
@@ -45,7 +46,14 @@ QUADRICEPS_GAIN_BOUNDS = [[1000.0, 10000.0], [500.0, 10000.0], [0.0, 300.0]]
 #: 0.05 N m are ~0.05 % of the loads, moving the secondary coordinates by ~0.005 mm / 0.005 deg
 #: (the passive default, 0.1 N / 0.005 N m, is below the contact force's smoothness at such loads)
 EQUILIBRIUM_TOLERANCES = {"force_tol_n": 0.5, "moment_tol_nm": 0.05}
-ROTATION_GAIN_BOUNDS = [[3.0, 60.0], [5.0, 120.0], [0.0, 1.0]]
+#: the solver's robustness options under weight-bearing loads (elastic-foundation forces along the
+#: casting normals are not the contact energy's gradient where the surfaces are not conforming, so
+#: the potential can be stationary with a residual left; see kneeflow.knee.equilibrium). The
+#: calibration keeps the defaults, so its published figures reproduce to the number.
+EQUILIBRIUM_OPTIONS = {**EQUILIBRIUM_TOLERANCES, "residual_fallback": True, "retry_fresh": True}
+#: the rotation controller acts implicitly (a spring about the target within each solve), so it
+#: can be stiff: 100-3000 N m/rad holds 10 N m of torque change to 0.2-6 deg before the integral acts
+ROTATION_GAIN_BOUNDS = [[100.0, 3000.0], [100.0, 10000.0], [0.0, 5.0]]
 
 
 def _section(config_section: dict | None) -> dict:
@@ -97,12 +105,12 @@ def _controller_settings(section: dict, vector: np.ndarray) -> ControllerSetting
                               quadriceps_limits_n=section["quadriceps_limits_n"],
                               rotation_gains=PIDGains(*map(float, vector[3:6])) if len(vector) > 3 else
                               PIDGains(0.0), rotation_limits_nm=section["rotation_limits_nm"],
-                              damping_nm_s=float(section.get("damping_nm_s", 0.0)))
+                              damping_nm_s=float(section.get("damping_nm_s", 0.0)),
+                              quadriceps_floor_n=float(section.get("quadriceps_floor_n", QUADRICEPS_FLOOR_N)),
+                              feed_forward=bool(section.get("feed_forward", True)))
 
 
 def _run(vector, spec, values, targets, loads, section) -> LoadControlledResult:
-    from dataclasses import replace
-
     from ..calibrate.parameters import apply_parameters
     from .load_controlled import flexion_inertia
     knee = apply_parameters(cached_knee(spec), values)
@@ -110,23 +118,10 @@ def _run(vector, spec, values, targets, loads, section) -> LoadControlledResult:
     t, flexion, rotation = _resampled(targets, float(section.get("time_step_s", 0.02)), window)
     settings = _controller_settings(section, np.asarray(vector, float))
     settings.inertia_kgm2 = settings.inertia_kgm2 or flexion_inertia(knee, flexion[0])
-    # the inverse dynamics' tau holds the shank and foot's own inertial moment I theta''; the
-    # forward dynamics adds it again, so the measured one is taken out of the applied load
-    acceleration = np.gradient(np.gradient(targets.flexion_rad, targets.time_s), targets.time_s)
-    flex = knee.flexion
-
-    def loads_at(time_s: float):
-        base = loads.at(time_s, knee)
-        if not loads.source:
-            return base
-        general = dict(base.generalized_n)
-        general[flex] = general.get(flex, 0.0) + settings.inertia_kgm2 * float(
-            np.interp(time_s, targets.time_s, acceleration))
-        return replace(base, generalized_n=general)
-
+    loads_at = loads_with_inertia(knee, loads, targets, settings.inertia_kgm2)
     rate0 = float(np.interp(t[0], targets.time_s, np.gradient(targets.flexion_rad, targets.time_s)))
     return simulate_load_controlled(knee, t, flexion, loads_at, rotation, settings,
-                                    EquilibriumSettings(**{**EQUILIBRIUM_TOLERANCES, **section.get("equilibrium", {})}),
+                                    EquilibriumSettings(**{**EQUILIBRIUM_OPTIONS, **section.get("equilibrium", {})}),
                                     initial_flexion_rate_rad_s=rate0)
 
 
@@ -204,7 +199,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
     spec = knee_spec_from_config(knee_path, section, geometry_dir)
     values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
-    targets = read_targets(trial_path)
+    targets = lowpass_targets(read_targets(trial_path), float(section.get("target_lowpass_hz", 6.0)))
     loads = read_trial_loads(loads_path, float(section.get("activation", 0.02)))
     # the flexion inertia of the shank and foot from the musculoskeletal model (the knee model's
     # bodies may be truncated by the CT's field of view)
@@ -243,7 +238,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
         "max_abs_residual": [float(np.abs(s.residual).max()) for s in result.states],
         "seconds_per_step": {"mean": float(np.mean(result.seconds)), "max": float(np.max(result.seconds))},
         "pressure_frames": frames, "parameters": values,
-        "equilibrium_tolerances": {**EQUILIBRIUM_TOLERANCES, **section.get("equilibrium", {})},
+        "equilibrium_settings": {**EQUILIBRIUM_OPTIONS, **section.get("equilibrium", {})},
         "flexion_inertia_kgm2": section.get("inertia_kgm2"),
         "loading": {"distal loads": "-tau of the inverse dynamics on the knee coordinates (id.csv), gravity in tau"
                     if loads.source else "none: gravity on, muscles at the activation",

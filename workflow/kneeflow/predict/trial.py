@@ -129,3 +129,45 @@ def read_trial_loads(folder: str | os.PathLike | None, activation: float = 0.02)
         if column.endswith("_N") and column.startswith(PASSENGER_PREFIXES):
             tension[column[:-2]] = np.interp(time_s, forces["time_s"].to_numpy(float), forces[column].to_numpy(float))
     return TrialLoads(time_s, generalized, tension, activation, str(folder))
+
+
+def loads_with_inertia(knee, loads: TrialLoads, targets: Targets, inertia_kgm2: float):
+    """``loads_at(t)``: the trial's loads at time t for ``knee``, with the shank and foot's own
+    inertial moment I theta''(measured) taken out of -tau on flexion (the inverse dynamics' tau
+    holds it; the forward dynamics adds I theta'' itself). Without an inverse-dynamics table the
+    loads are returned as they are."""
+    from dataclasses import replace
+
+    acceleration = np.gradient(np.gradient(targets.flexion_rad, targets.time_s), targets.time_s)
+    flexion = knee.flexion
+
+    def loads_at(time_s: float) -> KneeLoads:
+        base = loads.at(time_s, knee)
+        if not loads.source:
+            return base
+        general = dict(base.generalized_n)
+        general[flexion] = general.get(flexion, 0.0) + inertia_kgm2 * float(
+            np.interp(time_s, targets.time_s, acceleration))
+        return replace(base, generalized_n=general)
+
+    return loads_at
+
+
+def lowpass_targets(targets: Targets, cutoff_hz: float | None) -> Targets:
+    """The targets low-passed (4th-order Butterworth, zero phase: ``scipy.signal.filtfilt``) at
+    ``cutoff_hz`` (None or 0: unchanged): measured kinematics carry noise that the controllers'
+    proportional terms and the feed-forward's accelerations would amplify (6 Hz, as the
+    musculoskeletal stage filters coordinates for inverse dynamics)."""
+    if not cutoff_hz:
+        return targets
+    from scipy.signal import butter, filtfilt
+
+    dt = float(np.median(np.diff(targets.time_s)))
+    nyquist = 0.5 / dt
+    if cutoff_hz >= nyquist or len(targets.time_s) < 16:
+        return targets
+    b, a = butter(4, cutoff_hz / nyquist)
+
+    def smooth(x):
+        return None if x is None else filtfilt(b, a, np.asarray(x, float), padlen=min(3 * max(len(a), len(b)), len(x) - 1))
+    return Targets(targets.time_s, smooth(targets.flexion_rad), smooth(targets.internal_rotation_rad), targets.source)
