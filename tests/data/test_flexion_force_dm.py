@@ -73,3 +73,26 @@ def test_quadriceps_extend_the_knee_through_the_patellar_tendon(dm_contact):
         state = solve_equilibrium(dm, flexion, _state(dm, 45.0).q, loads)
         moments.append(flexion_generalized_force(dm, flexion, state.q, loads))
     assert moments[1] - moments[0] < -10.0                  # > 1 cm of effective quadriceps moment arm
+
+
+def test_a_stiff_spring_on_the_gs_rotation_prescribes_it_and_its_reaction_holds_it(dm_contact):
+    """GSLoad: a stiff spring puts the GS internal rotation where asked; the spring's force there,
+    applied as a constant generalized force on that coordinate, holds the same pose."""
+    from kneeflow.knee.equilibrium import GSLoad, KneeLoads, solve_equilibrium
+    from kneeflow.predict.load_controlled import internal_rotation
+
+    flexion = np.deg2rad(40.0)
+    loads = KneeLoads(muscle_activation={m: 0.05 for m in dm_contact.muscles}, gravity=False)
+    free = solve_equilibrium(dm_contact, flexion, None, loads)
+    target = internal_rotation(dm_contact, free) + np.deg2rad(3.0)
+    spring = GSLoad(stiffness=2.0e4, target=target)
+    held = solve_equilibrium(dm_contact, flexion, free.q,
+                             KneeLoads(**{**loads.__dict__, "gs_loads": {"tf_internal_rotation_rad": spring}}))
+    rotation = internal_rotation(dm_contact, held)
+    assert np.rad2deg(abs(rotation - target)) < 0.05
+    reaction = spring.force(rotation)
+    assert abs(reaction) > 0.1                                  # it took a torque to turn the tibia 3 deg
+    torque = GSLoad(constant=reaction)
+    again = solve_equilibrium(dm_contact, flexion, held.q,
+                              KneeLoads(**{**loads.__dict__, "gs_loads": {"tf_internal_rotation_rad": torque}}))
+    assert np.rad2deg(abs(internal_rotation(dm_contact, again) - rotation)) < 0.1

@@ -81,3 +81,21 @@ def test_cli_runs_and_reports_bad_input(dm_dir, tmp_path, capsys):
     assert main(["-q", "predict", "--knee", str(tmp_path / "no.osim"), "--params", "none", "--trial", str(trial),
                  "--loads", str(trial), "--out", str(tmp_path / "out2")]) == 2
     assert "no.osim" in capsys.readouterr().err
+
+
+def test_rotation_pid_follows_a_measured_internal_rotation(dm_dir, tmp_path):
+    """A Grood & Suntay target with rotation: the implicit rotation PID follows it within 1 deg."""
+    from kneeflow.predict.stage import run_prediction
+    trial = tmp_path / "trial"
+    trial.mkdir()
+    t, flexion = _trial(trial)
+    rotation_deg = 2.0 + 3.0 * (np.rad2deg(flexion) - 30.0) / 20.0          # 2 -> 5 deg with flexion
+    pd.DataFrame({"time_s": t, "tf_flexion_deg": np.rad2deg(flexion), "tf_internal_rotation_deg": rotation_deg,
+                  "tf_anterior_translation_mm": np.zeros_like(t)}).to_csv(trial / "targets.csv", index=False)
+    out = tmp_path / "prediction"
+    qc = run_prediction(dm_dir / "DM.osim", None, trial / "targets.csv", trial, out,
+                        {"tuning_points": 2, "time_step_s": 0.05, "min_flexion_deg": 25.0}, workers=1)
+    assert qc["rotation_tracked"]
+    assert qc["tracking"]["internal_rotation_rms_deg"] < 1.0 and qc["tracking"]["flexion_rms_deg"] < 1.0, qc["tracking"]
+    pid = pd.read_csv(out / "pid.csv")
+    assert np.abs(pid["rotation_torque_nm"]).max() > 0.05          # the controller did work

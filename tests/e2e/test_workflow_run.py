@@ -138,3 +138,21 @@ def test_demo_calibration_recovers_the_hidden_truth(workdir):
     doe = (workdir / "results" / "demo" / "calibration" / "doe.csv").read_text().splitlines()
     assert len(doe) == 1 + 64 + 30
     assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8
+
+
+def test_demo_lunge_prediction_against_the_truth(workdir):
+    """Issue 6 on the demo, in the default run: the lunge predicted by the calibrated knee under
+    the musculoskeletal stage's loads (PID quadriceps and rotation), against the truth knee's lunge:
+    tracking within 1 deg, secondary kinematics within 1 mm / 1 deg RMS, TF contact within 5 % of
+    its peak; every output file present, saturation reported."""
+    out = workdir / "results" / "demo" / "prediction" / "lunge"
+    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json"):
+        assert (out / name).is_file(), name
+    assert list((out / "pressure").glob("*.ply"))
+    validation = json.loads((out / "validation.json").read_text())
+    assert validation["tracking_within_limits"], validation["dofs"]
+    assert validation["secondary_within_limits"], validation["dofs"]
+    assert validation["tf_contact"]["within_limit"], validation["tf_contact"]
+    qc = json.loads((out / "qc.json").read_text())
+    assert qc["rotation_tracked"] and qc["tuning_candidates"] == 20
+    assert "quadriceps_saturated_steps" in qc and "rotation_saturated_steps" in qc

@@ -63,3 +63,41 @@ def test_reverse_acting_output_lowers_the_measurement():
         u, _ = pid.update(0.4, x, dt)
         x += dt * (-u + 0.5)             # a constant disturbance the integral must cancel
     assert x == pytest.approx(0.4, abs=1e-4) and u == pytest.approx(0.5, abs=1e-3)
+
+
+def test_implicit_step_against_a_compliant_plant():
+    # plant: m = c u (a rotational compliance, no dynamics); the implicit output line
+    # u(m) = constant + s (r - m) meets it at m = c (constant + s r) / (1 + c s)
+    pid = PIDController(PIDGains(kp=300.0, ki=1000.0), lower=-50.0, upper=50.0, bias=2.0)
+    c, r, dt = 0.01, 0.1, 0.01
+    s, constant = pid.implicit(dt)
+    assert s == pytest.approx(300.0 + 1000.0 * dt) and constant == pytest.approx(2.0)
+    m = c * (constant + s * r) / (1 + c * s)
+    u, saturated = pid.commit(r, m, dt)
+    assert u == pytest.approx(m / c) and not saturated
+    assert pid.integral == pytest.approx((r - m) * dt)
+    # repeated steps converge on the target (integral action), even with c s >> 1
+    pid = PIDController(PIDGains(kp=3000.0, ki=30000.0), lower=-50.0, upper=50.0)
+    m = 0.0
+    for _ in range(200):
+        s, constant = pid.implicit(dt)
+        m = c * (constant + s * r) / (1 + c * s)
+        pid.commit(r, m, dt)
+    assert m == pytest.approx(r, abs=1e-6)
+
+
+def test_implicit_step_saturates_and_holds_the_integral():
+    pid = PIDController(PIDGains(kp=1000.0, ki=1000.0), lower=-5.0, upper=5.0)
+    u, saturated = pid.commit(1.0, 0.0, 0.01)        # wants 1000 + 10: clipped
+    assert u == 5.0 and saturated and pid.integral == 0.0
+
+
+def test_derivative_on_the_error_ignores_a_followed_ramp():
+    on_error = PIDController(PIDGains(kp=0.0, kd=1.0), derivative_on="error")
+    on_measurement = PIDController(PIDGains(kp=0.0, kd=1.0))
+    for k in range(5):                               # the measurement follows a ramp target exactly
+        u_error, _ = on_error.update(0.1 * k, 0.1 * k, 0.1)
+        u_measurement, _ = on_measurement.update(0.1 * k, 0.1 * k, 0.1)
+    assert u_error == pytest.approx(0.0) and u_measurement == pytest.approx(-1.0)
+    with pytest.raises(ValueError, match="derivative_on"):
+        PIDController(PIDGains(1.0), derivative_on="target")
