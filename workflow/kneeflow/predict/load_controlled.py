@@ -308,9 +308,9 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
             # stiffness) is not in it: the last step's miss of the linearised moment is added
             # (a one-step disturbance estimate), else the knee lags steadily behind a moving target
             last = with_quadriceps(base, shares, rows["quad"][k - 1], flexor_shares, settings.quadriceps_floor_n)
-            predicted = flexion_generalized_force(knee, previous.flexion_rad, previous.q, last, equilibrium) + miss
+            linear = flexion_generalized_force(knee, previous.flexion_rad, previous.q, last, equilibrium)
             wanted = inertia * target_acceleration[k] + settings.damping_nm_s * omega
-            quad_pid.bias = rows["quad"][k - 1] + (wanted - predicted) / moment_per_newton
+            quad_pid.bias = rows["quad"][k - 1] + (wanted - linear - miss) / moment_per_newton
         quad, quad_sat = quad_pid.update(target[k], theta, dt)
         loads = with_quadriceps(base, shares, quad, flexor_shares, settings.quadriceps_floor_n)
         if track_ie:                                 # the rotation controller as a spring in this step's solve
@@ -329,7 +329,7 @@ def simulate_load_controlled(knee, time_s, target_flexion_rad, loads_at: Callabl
                                    f"quadriceps {quad:.0f} N): {exc}", exc.residual, exc.q) from None
         moment = flexion_generalized_force(knee, theta, state.q, loads, equilibrium)
         if settings.feed_forward and k > 0:
-            miss = moment - (predicted + moment_per_newton * (quad - rows["quad"][k - 1]))
+            miss = moment - (linear + moment_per_newton * (quad - rows["quad"][k - 1]))
         ie_now = internal_rotation(knee, state)
         for key, value in (("flexion", theta), ("rate", omega), ("ie", ie_now), ("quad", quad),
                            ("quad_sat", quad_sat), ("torque", torque), ("torque_sat", torque_sat), ("moment", moment)):
