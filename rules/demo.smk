@@ -137,6 +137,11 @@ rule demo_prediction_validation:
     output:
         report("results/demo/prediction/lunge/validation.json", category="Prediction",
                caption="../workflow/report/prediction_validation.rst"),
+    params:
+        # the issue's limits: RMS of AP, ML, SI (mm) and VV, flexion, IE (deg); TF contact / peak
+        translation_mm=1.0,
+        rotation_deg=1.0,
+        contact_of_peak=0.05,
     log:
         "logs/demo/demo_prediction_validation.log",
     benchmark:

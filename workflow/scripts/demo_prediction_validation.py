@@ -6,7 +6,10 @@ from kneeflow.snakemake_support import run_rule
 
 def main():
     i = snakemake.input
-    write_prediction_validation(i.kinematics, i.forces, i.truth_kinematics, i.truth_forces, snakemake.output[0])
+    p = snakemake.params
+    write_prediction_validation(i.kinematics, i.forces, i.truth_kinematics, i.truth_forces, snakemake.output[0],
+                                translation_mm=float(p.translation_mm), rotation_deg=float(p.rotation_deg),
+                                contact_of_peak=float(p.contact_of_peak))
 
 
 run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)

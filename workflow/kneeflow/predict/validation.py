@@ -22,16 +22,15 @@ import pandas as pd
 from ..errors import InputError
 from ..provenance import provenance, write_json
 
-#: DOF -> (prediction column, scale to the unit, truth column, unit, limit)
+#: DOF -> (prediction column, scale to the unit, truth column, unit)
 DOFS = {
-    "flexion": ("tf_flexion_rad", np.rad2deg(1.0), "tf_flexion_deg", "deg", 1.0),
-    "internal_rotation": ("tf_internal_rotation_rad", np.rad2deg(1.0), "tf_internal_rotation_deg", "deg", 1.0),
-    "varus_valgus": ("tf_adduction_rad", np.rad2deg(1.0), "tf_adduction_deg", "deg", 1.0),
-    "anterior": ("tf_anterior_translation_m", 1e3, "tf_anterior_translation_mm", "mm", 1.0),
-    "medial_lateral": ("tf_lateral_translation_m", 1e3, "tf_lateral_translation_mm", "mm", 1.0),
-    "superior": ("tf_superior_translation_m", 1e3, "tf_superior_translation_mm", "mm", 1.0),
+    "flexion": ("tf_flexion_rad", np.rad2deg(1.0), "tf_flexion_deg", "deg"),
+    "internal_rotation": ("tf_internal_rotation_rad", np.rad2deg(1.0), "tf_internal_rotation_deg", "deg"),
+    "varus_valgus": ("tf_adduction_rad", np.rad2deg(1.0), "tf_adduction_deg", "deg"),
+    "anterior": ("tf_anterior_translation_m", 1e3, "tf_anterior_translation_mm", "mm"),
+    "medial_lateral": ("tf_lateral_translation_m", 1e3, "tf_lateral_translation_mm", "mm"),
+    "superior": ("tf_superior_translation_m", 1e3, "tf_superior_translation_mm", "mm"),
 }
-CONTACT_LIMIT_OF_PEAK = 0.05
 
 
 def _read(path, what: str) -> pd.DataFrame:
@@ -42,9 +41,11 @@ def _read(path, what: str) -> pd.DataFrame:
 
 
 def prediction_errors(kinematics: pd.DataFrame, forces: pd.DataFrame, truth_kinematics: pd.DataFrame,
-                      truth_forces: pd.DataFrame) -> dict:
-    """The error summary (module docstring); the prediction's rows outside the truth's time span
-    are left out."""
+                      truth_forces: pd.DataFrame, translation_mm: float = 1.0, rotation_deg: float = 1.0,
+                      contact_of_peak: float = 0.05) -> dict:
+    """The error summary (module docstring) with the limits ``translation_mm`` and
+    ``rotation_deg`` (RMS per DOF) and ``contact_of_peak`` (TF contact RMS / peak); the
+    prediction's rows outside the truth's time span are left out."""
     for table, column, name in ((kinematics, "time_s", "prediction kinematics"), (forces, "time_s", "prediction forces"),
                                 (truth_kinematics, "time_s", "truth kinematics"), (truth_forces, "time_s", "truth forces")):
         if column not in table.columns:
@@ -56,7 +57,8 @@ def prediction_errors(kinematics: pd.DataFrame, forces: pd.DataFrame, truth_kine
         raise InputError(None, "prediction time_s", f"times within the truth's {tt[0]:g}-{tt[-1]:g} s",
                          f"{t[0]:g}-{t[-1]:g} s")
     out = {"frames": int(inside.sum()), "window_s": [float(t[inside][0]), float(t[inside][-1])], "dofs": {}}
-    for dof, (column, scale, truth_column, unit, limit) in DOFS.items():
+    for dof, (column, scale, truth_column, unit) in DOFS.items():
+        limit = rotation_deg if unit == "deg" else translation_mm
         predicted = kinematics[column].to_numpy(float)[inside] * scale
         true = np.interp(t[inside], tt, truth_kinematics[truth_column].to_numpy(float))
         rms = float(np.sqrt(np.mean((predicted - true) ** 2)))
@@ -68,19 +70,23 @@ def prediction_errors(kinematics: pd.DataFrame, forces: pd.DataFrame, truth_kine
     peak = float(np.max(true_tf))
     rms = float(np.sqrt(np.mean((tf - true_tf) ** 2)))
     out["tf_contact"] = {"rms_n": rms, "truth_peak_n": peak, "predicted_peak_n": float(np.max(tf)),
-                         "rms_of_peak": rms / peak if peak > 0 else None, "limit_of_peak": CONTACT_LIMIT_OF_PEAK,
-                         "within_limit": bool(peak > 0 and rms / peak <= CONTACT_LIMIT_OF_PEAK)}
+                         "rms_of_peak": rms / peak if peak > 0 else None, "limit_of_peak": contact_of_peak,
+                         "within_limit": bool(peak > 0 and rms / peak <= contact_of_peak)}
     secondary = ("varus_valgus", "anterior", "medial_lateral", "superior")
     out["secondary_within_limits"] = all(out["dofs"][d]["within_limit"] for d in secondary)
     out["tracking_within_limits"] = all(out["dofs"][d]["within_limit"] for d in ("flexion", "internal_rotation"))
     return out
 
 
-def write_prediction_validation(kinematics_csv, forces_csv, truth_kinematics_csv, truth_forces_csv, out_json) -> dict:
+def write_prediction_validation(kinematics_csv, forces_csv, truth_kinematics_csv, truth_forces_csv, out_json,
+                                translation_mm: float = 1.0, rotation_deg: float = 1.0,
+                                contact_of_peak: float = 0.05) -> dict:
     """Read the four tables, write the summary (with provenance) to ``out_json``; return it."""
+    limits = {"translation_mm": translation_mm, "rotation_deg": rotation_deg, "contact_of_peak": contact_of_peak}
     summary = prediction_errors(_read(kinematics_csv, "prediction kinematics"), _read(forces_csv, "prediction forces"),
-                                _read(truth_kinematics_csv, "truth kinematics"), _read(truth_forces_csv, "truth forces"))
-    summary["provenance"] = provenance({}, {"kinematics": kinematics_csv, "forces": forces_csv,
+                                _read(truth_kinematics_csv, "truth kinematics"), _read(truth_forces_csv, "truth forces"),
+                                **limits)
+    summary["provenance"] = provenance(limits, {"kinematics": kinematics_csv, "forces": forces_csv,
                                             "truth_kinematics": truth_kinematics_csv, "truth_forces": truth_forces_csv})
     write_json(out_json, summary)
     return summary
