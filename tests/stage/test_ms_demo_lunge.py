@@ -70,4 +70,5 @@ def test_tibiofemoral_contact_in_a_physiological_range(lunge):
     assert share[reactions["tf_total_N"].idxmax()] > 0.4
     ik = pd.read_csv(out / "ik.csv")
     knee = np.degrees(ik[next(c for c in ik.columns if c.startswith("knee_flex_r_"))])
-    assert 85 <= knee.max() <= 100                                    # a deep lunge
+    from kneeflow.demo.trials import LUNGE
+    assert abs(knee.max() - LUNGE["knee_flex_r_deg"]) <= 3.0          # IK recovers the lunge's depth
