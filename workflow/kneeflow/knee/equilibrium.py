@@ -118,7 +118,6 @@ class EquilibriumSettings:
     retry_toggled_geometric: bool = True    # a stalled solve is retried once with geometric_stiffness toggled
     residual_fallback: bool = False         # where no damped Newton step is accepted, a step on |g| alone
     retry_fresh: bool = False               # a failed warm-started solve is retried from paths frozen at q0
-    merit: str = "energy"                   # "energy": steps judged by the potential first; "residual": by |g| only
     geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
     hessian_reuse_rad: float = np.deg2rad(3.0)  # reuse the paths' d2L/dq2 over this much flexion
     _retried: bool = False                  # internal: the toggled retry is running
@@ -326,9 +325,11 @@ class _Evaluator:
         cached = self._contact_terms if self._contact_terms is not None and self._contact_terms[0] == key else None
         terms = {}
         for pair in knee.contacts:
-            if cached is not None and pair.name in cached[1] and (not tangent or cached[1][pair.name][4] is not None
-                                                                   or cached[1][pair.name][3] is None):
-                result, contact_energy, Qc, M, Kc = cached[1][pair.name]
+            hit = cached[1].get(pair.name) if cached is not None else None
+            if hit is not None and tangent and hit[3] is not None and hit[4] is None:
+                hit = None                   # evaluated without the tangent that is wanted now
+            if hit is not None:
+                result, contact_energy, Qc, M, Kc = hit
             else:
                 Xc = poses[pair.casting_body] @ pair.casting_in_body
                 Xt = poses[pair.target_body] @ pair.target_in_body
@@ -503,8 +504,9 @@ def flexion_generalized_force(knee: KneeModel, flexion_rad: float, q: np.ndarray
         W = dT[:3, :3] @ rel[0, :3, :3].T
         w = np.array([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2
         force += float(dT[:3, 3] @ f_ext + w @ m_ext)
+    gs = knee.grood_suntay(poses) if loads.gs_loads else {}
     for name, load in loads.gs_loads.items():
-        v = knee.grood_suntay(poses)[name]
+        v = gs[name]
         force += load.force(float(v[0])) * float(v[1] - v[2]) / (2 * h)
     force += float(loads.generalized_n.get(knee.flexion, 0.0))
     return force
@@ -582,9 +584,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         g, K, state = ev.evaluate(q)
         if inherited and ev.observed_defect is None:
             ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
-    if settings.merit not in ("energy", "residual"):
-        raise ValueError(f"merit must be 'energy' or 'residual', got {settings.merit!r}")
-    residual_mode = settings.merit == "residual"
+    residual_mode = False               # after a residual fallback step: steps judged by |g| only
 
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
@@ -650,7 +650,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             nu *= 2
             if mu > 1e12:
                 break
-        if not accepted and (settings.residual_fallback or residual_mode):
+        if not accepted and settings.residual_fallback:
             # no damped Newton step lowers the potential or the residual: where the forces are
             # not the potential's gradient (elastic-foundation forces along the casting normals
             # on a faceted target) the potential can be stationary with a residual left; then a
