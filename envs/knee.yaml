@@ -9,6 +9,7 @@ dependencies:
   - pyyaml=6.0
   - trimesh=5.2
   - rtree=1.4
+  - numba=0.68
   - pip
   - pip:
       - osqp==1.1.3

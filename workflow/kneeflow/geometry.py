@@ -11,6 +11,8 @@ import os
 import numpy as np
 import trimesh
 
+from .kernels import trilinear_lookup
+
 
 def closest_point_on_triangles(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Closest point (n, 3) of each triangle (n, 3, 3) to each point (n, 3), exact.
@@ -240,39 +242,12 @@ class SignedDistanceGrid:
 
     def __call__(self, points: np.ndarray, gradient: bool = False):
         """Signed distance (m) at each point (n, 3), in the mesh frame; with ``gradient`` also d/dx (n, 3)."""
-        points = np.asarray(points, dtype=float)
-        u = (points - self.origin_m) * (1.0 / self.spacing_m)
-        upper = np.asarray(self.shape) - 1
-        # outside the grid: the value at the nearest grid point plus the distance to the grid, so
-        # the field stays continuous across the grid's faces
-        clamped = np.clip(u, 0.0, upper)
-        beyond = u - clamped
-        outside_m = np.sqrt(np.einsum("ij,ij->i", beyond, beyond)) * self.spacing_m
-        i0 = np.minimum(clamped.astype(np.intp), upper - 1)          # floor (clamped >= 0)
-        f = clamped - i0
-        ny, nz = self.shape[1], self.shape[2]
-        flat = (i0[:, 0] * ny + i0[:, 1]) * nz + i0[:, 2]
-        v = self.values_m.reshape(-1)
-        sx, sy = ny * nz, nz
-        c000, c001 = v[flat], v[flat + 1]
-        c010, c011 = v[flat + sy], v[flat + sy + 1]
-        c100, c101 = v[flat + sx], v[flat + sx + 1]
-        c110, c111 = v[flat + sx + sy], v[flat + sx + sy + 1]
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = c000 + fx * (c100 - c000)                   # interpolate along x
-        c01 = c001 + fx * (c101 - c001)
-        c10 = c010 + fx * (c110 - c010)
-        c11 = c011 + fx * (c111 - c011)
-        c0 = c00 + fy * (c10 - c00)                       # then y
-        c1 = c01 + fy * (c11 - c01)
-        value = c0 + fz * (c1 - c0) + outside_m           # then z
-        if not gradient:
-            return value
-        d0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000))
-        d1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001))
-        gx = d0 + fz * (d1 - d0)
-        gy0, gy1 = c10 - c00, c11 - c01
-        gy = gy0 + fz * (gy1 - gy0)
-        gz = c1 - c0
-        grad = np.stack([gx, gy, gz], axis=1) / self.spacing_m
-        return value, grad
+        points = np.ascontiguousarray(points, dtype=float)
+        shape = points.shape
+        if not hasattr(self, "_flat_values"):
+            self._flat_values = np.ascontiguousarray(self.values_m, dtype=float).reshape(-1)
+            self._shape_array = np.asarray(self.shape, dtype=np.int64)
+        value, grad = trilinear_lookup(self._flat_values, self._shape_array, np.asarray(self.origin_m, dtype=float),
+                                       float(self.spacing_m), points.reshape(-1, 3), bool(gradient))
+        value = value.reshape(shape[:-1])
+        return (value, grad.reshape(shape)) if gradient else value

@@ -68,6 +68,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..kernels import ellipsoid_tangent_points, newton_eberly
+
 __all__ = [
     "NO_WRAP", "INSIDE_RADIUS", "WRAPPED", "MANDATORY_WRAP", "WRAP_ERROR", "METHODS",
     "WrapSolution", "parse_quadrant", "method_id", "wrap_ellipsoid", "wrap_cylinder", "wrap_sphere",
@@ -301,52 +303,14 @@ def _newton_eberly(sq, weighted, t):
     (t + a_j^2)^2 (2 or 3 axes), as WrapEllipsoid runs it: from ``t``, at most 64 steps, stop
     when |f| < 1e-9. Returns the (t + a_i^2) at the stop and whether it converged; rows that do
     not converge return the factors of their 64th evaluation (OpenSim's 2-D routine uses them,
-    the 3-D one leaves its output unchanged)."""
-    nax = len(sq)
+    the 3-D one leaves its output unchanged). Each row runs its own loop
+    (:func:`kneeflow.kernels.newton_eberly`)."""
+    t = np.asarray(t, dtype=float)
     n = t.size
-    outs = [np.full(n, np.nan) for _ in range(nax)]
-    conv = np.zeros(n, dtype=bool)
-    idx = np.arange(n)
-    sq = [np.asarray(x, dtype=float) for x in sq]
-    wt = [np.asarray(x, dtype=float) for x in weighted]
-    live = np.ones(n, dtype=bool)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        for _ in range(64):
-            F = [t + s_ for s_ in sq]
-            if nax == 3:
-                P, Q, R = F
-                P2, Q2, R2 = P * P, Q * Q, R * R
-                f = P2 * Q2 * R2 - wt[0] * Q2 * R2 - wt[1] * P2 * R2 - wt[2] * P2 * Q2
-            else:
-                P, Q = F
-                P2, Q2 = P * P, Q * Q
-                f = P2 * Q2 - wt[0] * Q2 - wt[1] * P2
-            done = live & (np.abs(f) < 1e-9)
-            for o, x in zip(outs, F):
-                o[idx[live]] = x[live]            # last evaluation (kept for non-converged rows)
-            if done.any():
-                conv[idx[done]] = True
-                live &= ~done
-                if not live.any():
-                    break
-                if live.size > 256 and live.sum() < 0.6 * live.size:
-                    keep = live
-                    idx, t, live = idx[keep], t[keep], live[keep]
-                    sq = [x[keep] if x.ndim else x for x in sq]
-                    wt = [x[keep] for x in wt]
-                    F = [x[keep] for x in F]
-                    f = f[keep]
-            if nax == 3:
-                P, Q, R = F
-                PQ, PR, QR = P * Q, P * R, Q * R
-                PQR = PQ * R
-                fp = 2.0 * (PQR * (QR + PR + PQ) - wt[0] * QR * (Q + R) - wt[1] * PR * (P + R)
-                            - wt[2] * PQ * (P + Q))
-            else:
-                P, Q = F
-                fp = 2.0 * (P * Q * (P + Q) - wt[0] * Q - wt[1] * P)
-            t = np.where(live, t - f / fp, t)
-    return (*outs, conv)
+    columns = lambda xs: np.ascontiguousarray(np.stack([np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in xs],
+                                                       axis=1))
+    factors, conv = newton_eberly(columns(sq), columns(weighted), np.ascontiguousarray(t.reshape(n)))
+    return (*factors.T, conv)
 
 
 def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for_special=None):
@@ -409,16 +373,6 @@ def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for
 # ---------------------------------------------------------------------------------------------
 
 
-def _tangent_residuals(R, d1, P, A2, VS, V4):
-    """calcTangentPoint's four residuals (rows) and their sum of squares; column layout (3, m)."""
-    nr0, nr1, nr2 = 2.0 * R[0] / A2[0], 2.0 * R[1] / A2[1], 2.0 * R[2] / A2[2]
-    e0 = VS[0] * R[0] + VS[1] * R[1] + VS[2] * R[2] + V4
-    e1 = -1.0 + R[0] * R[0] / A2[0] + R[1] * R[1] / A2[1] + R[2] * R[2] / A2[2]
-    e2 = nr0 * R[0] + nr1 * R[1] + nr2 * R[2] + d1
-    e3 = nr0 * P[0] + nr1 * P[1] + nr2 * P[2] + d1
-    return (e0, e1, e2, e3), e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
-
-
 def _calc_tangent_points(pe, r, p, a, vs, vs4):
     """WrapEllipsoid::calcTangentPoint for many problems at once (ellipsoid centred at 0).
 
@@ -426,7 +380,9 @@ def _calc_tangent_points(pe, r, p, a, vs, vs4):
     ``vs``, ``vs4``: the wrapping plane vs.x + vs4 = 0. All normalised coordinates. Each problem
     runs OpenSim's damped Gauss-Newton iteration (4 residuals: in the plane, on the surface, and
     the two tangency conditions; damping alpha from 0.01, x4 while the residual grows, /8 after,
-    then step doubling while it falls), to ssq <= 1e-8 or 50 outer iterations.
+    then step doubling while it falls), to ssq <= 1e-8 or 50 outer iterations
+    (:func:`kneeflow.kernels.ellipsoid_tangent_points`); an end point on the surface is its own
+    tangent point.
     """
     r = np.array(r, dtype=float, copy=True)
     on_surface = np.abs(pe) < 1e-4
@@ -434,103 +390,12 @@ def _calc_tangent_points(pe, r, p, a, vs, vs4):
     work = np.nonzero(~on_surface)[0]
     if work.size == 0:
         return r
-    R = r[work].T.copy()
-    P = p[work].T.copy()
-    A2 = (a[work] * a[work]).T.copy()
-    VS = vs[work].T.copy()
-    V4 = vs4[work].copy()
-    m = work.size
-    d1 = -(2.0 * R[0] / A2[0] * R[0] + 2.0 * R[1] / A2[1] * R[1] + 2.0 * R[2] / A2[2] * R[2])
-    E, ssq = _tangent_residuals(R, d1, P, A2, VS, V4)
-    E = np.array(E)
-    ssqo = ssq.copy()
-    alpha = np.full(m, 0.01)
-    nit = np.zeros(m, dtype=int)
-    p1m = P / np.sqrt(P[0] * P[0] + P[1] * P[1] + P[2] * P[2])        # unit (p1 - m), m = 0
-    eye = np.arange(4)
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        while True:
-            act = np.nonzero((ssq > ELLIPSOID_TINY) & (nit < 50))[0]
-            if act.size == 0:
-                break
-            nit[act] += 1
-            full = act.size == m
-            Ra = R if full else R[:, act]
-            Pa = P if full else P[:, act]
-            A2a = A2 if full else A2[:, act]
-            VSa = VS if full else VS[:, act]
-            V4a = V4 if full else V4[act]
-            k = act.size
-            D = np.zeros((k, 4, 4))
-            D[:, :3, 0] = VSa.T
-            D[:, :3, 1] = (2.0 * Ra / A2a).T
-            D[:, :3, 2] = (2.0 * (2.0 * Ra) / A2a).T
-            D[:, :3, 3] = (2.0 * Pa / A2a).T
-            D[:, 3, 2] = 1.0
-            D[:, 3, 3] = 1.0
-            dv = Pa - Ra
-            dv = dv / np.sqrt(dv[0] * dv[0] + dv[1] * dv[1] + dv[2] * dv[2])
-            pm = p1m if full else p1m[:, act]
-            pcos = dv[0] * pm[0] + dv[1] * pm[1] + dv[2] * pm[2]
-            dd = np.where(pcos > 0.1, 1.0 - pcos ** 100, 1.0)
-            Ea = E if full else E[:, act]
-            vvec = -np.einsum("kij,jk->ki", D, Ea)
-            D2 = np.einsum("kil,kjl->kij", D, D)
-            diag = D2[:, eye, eye].copy()
-            ssq_a = ssq[act]
-            ssqo_a = ssqo[act]
-            al = alpha[act]
-            Rn = Ra.copy()
-            d1a = d1[act]
-            vt = np.zeros((k, 4))
-            nit2 = np.zeros(k, dtype=int)
-            cond = (ssq_a >= ssqo_a) & (nit2 < 1000)
-            while cond.any():
-                M = D2.copy()
-                M[:, eye, eye] = diag * (1.0 + al)[:, None]
-                try:
-                    sol = np.linalg.solve(M, vvec[..., None])[..., 0]
-                except np.linalg.LinAlgError:
-                    sol = np.einsum("kij,kj->ki", np.linalg.pinv(M), vvec)
-                vt = np.where(cond[:, None], dd[:, None] * sol / 16.0, vt)
-                Rt = Rn + vt[:, :3].T
-                d1t = d1a + vt[:, 3]
-                Et, st = _tangent_residuals(Rt, d1t, Pa, A2a, VSa, V4a)
-                Rn = np.where(cond, Rt, Rn)
-                d1a = np.where(cond, d1t, d1a)
-                ssqo_a = np.where(cond, ssq_a, ssqo_a)
-                ssq_a = np.where(cond, st, ssq_a)
-                al = np.where(cond, al * 4.0, al)
-                nit2 += cond
-                cond = (ssq_a >= ssqo_a) & (nit2 < 1000)
-            al = al / 8.0
-            fakt = np.full(k, 0.5)
-            nit2[:] = 0
-            cond = (ssq_a <= ssqo_a) & (nit2 < 1000)
-            while cond.any():
-                fakt = np.where(cond, fakt * 2.0, fakt)
-                Rt = Rn + (vt[:, :3] * fakt[:, None]).T
-                d1t = d1a + vt[:, 3] * fakt
-                Et, st = _tangent_residuals(Rt, d1t, Pa, A2a, VSa, V4a)
-                Rn = np.where(cond, Rt, Rn)
-                d1a = np.where(cond, d1t, d1a)
-                ssqo_a = np.where(cond, ssq_a, ssqo_a)
-                ssq_a = np.where(cond, st, ssq_a)
-                nit2 += cond
-                cond = (ssq_a <= ssqo_a) & (nit2 < 1000)
-            Rn = Rn - (vt[:, :3] * fakt[:, None]).T
-            d1a = d1a - vt[:, 3] * fakt
-            Et, st = _tangent_residuals(Rn, d1a, Pa, A2a, VSa, V4a)
-            if full:
-                R, d1, E, ssq, ssqo, alpha = Rn, d1a, np.array(Et), st, st.copy(), al
-            else:
-                R[:, act] = Rn
-                d1[act] = d1a
-                E[:, act] = np.array(Et)
-                ssq[act] = st
-                ssqo[act] = st
-                alpha[act] = al
-    r[work] = R.T
+    P = np.ascontiguousarray(p[work], dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p1m = P / np.sqrt(P[:, 0] * P[:, 0] + P[:, 1] * P[:, 1] + P[:, 2] * P[:, 2])[:, None]  # unit (p1 - m), m = 0
+    r[work] = ellipsoid_tangent_points(np.ascontiguousarray(r[work]), P, np.ascontiguousarray(a[work] * a[work]),
+                                       np.ascontiguousarray(vs[work], dtype=float),
+                                       np.ascontiguousarray(vs4[work], dtype=float), np.ascontiguousarray(p1m))
     return r
 
 

@@ -1,0 +1,52 @@
+"""The compiled kernels against analytic answers (the OpenSim wrap cross-checks are in test_wrapping)."""
+
+import numpy as np
+import pytest
+
+from kneeflow.kernels import _solve4, newton_eberly, trilinear_lookup
+from kneeflow.ms.wrapping import ellipsoid_closest_point
+
+
+def test_trilinear_lookup_reproduces_a_linear_field_and_its_gradient():
+    shape = (7, 5, 6)
+    origin, spacing = np.array([0.01, -0.02, 0.005]), 0.002
+    slope, offset = np.array([0.3, -1.2, 0.7]), 0.004
+    nodes = origin + spacing * np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), axis=-1)
+    values = (nodes @ slope + offset).reshape(-1)
+    rng = np.random.default_rng(3)
+    inside = origin + rng.uniform(0, 1, size=(200, 3)) * spacing * (np.array(shape) - 1)
+    value, grad = trilinear_lookup(values, np.array(shape), origin, spacing, inside, True)
+    np.testing.assert_allclose(value, inside @ slope + offset, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(grad, np.broadcast_to(slope, grad.shape), rtol=1e-12)
+    # beyond the grid: the value at the nearest grid point plus the distance to the grid
+    corner = origin + spacing * (np.array(shape) - 1)
+    beyond = corner + np.array([[0.003, 0.0, 0.004]])
+    value, grad = trilinear_lookup(values, np.array(shape), origin, spacing, beyond, False)
+    assert grad.shape == (0, 3)
+    assert value[0] == pytest.approx(corner @ slope + offset + 0.005, abs=1e-15)
+
+
+def test_solve4_matches_numpy_and_reports_a_singular_system():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        M = rng.normal(size=(4, 4)) + 4 * np.eye(4)
+        b = rng.normal(size=4)
+        x = np.empty(4)
+        assert _solve4(M.copy(), b.copy(), x)
+        np.testing.assert_allclose(x, np.linalg.solve(M, b), rtol=1e-12)
+    singular = np.ones((4, 4))
+    assert not _solve4(singular, np.ones(4), np.empty(4))
+
+
+def test_newton_eberly_closest_point_on_a_sphere_is_radial():
+    # (OpenSim runs it in coordinates normalised to radii near 1: the stop |f| < 1e-9 is absolute)
+    r = 1.1
+    points = np.array([[2.5, 0.5, -1.0], [0.05, 0.15, 0.1], [-1.5, 2.0, 0.5]])
+    closest = ellipsoid_closest_point(np.full(3, r), points)
+    # (to ~1e-6 inside: the stop on the absolute f is that loose there)
+    np.testing.assert_allclose(closest, r * points / np.linalg.norm(points, axis=1, keepdims=True), atol=1e-5)
+    # the kernel itself: t + r^2 = r |p| at the root (for a sphere), converged
+    sq = np.full((3, 3), r * r)
+    factors, conv = newton_eberly(sq, sq * points ** 2, r * np.linalg.norm(points, axis=1))
+    assert conv.all()
+    np.testing.assert_allclose(factors[:, 0], r * np.linalg.norm(points, axis=1), rtol=1e-6)

@@ -1,0 +1,262 @@
+"""Compiled (numba) inner loops of the hot paths, each one the scalar form of a vectorised numpy
+algorithm documented where it is used.
+
+The equilibrium solve spends its time in a few iterations over many small, independent problems:
+trilinear lookups of a signed distance grid (elastic-foundation contact,
+:class:`kneeflow.geometry.SignedDistanceGrid`), Eberly's Newton iteration for the closest point
+on an ellipse or ellipsoid and OpenSim's damped Gauss-Newton for an ellipsoid's tangent points
+(:mod:`kneeflow.ms.wrapping`). Vectorised numpy runs those iterations in lock step over masked
+arrays, paying a dozen array operations per step for problems that need a handful of flops; here
+each problem runs its own loop. The arithmetic is that of the numpy code, in the same order
+(no fast-math), so the trilinear lookup returns the same bits; the iterations agree to round-off.
+
+Kernels are compiled on first use and cached on disk beside this module (``cache=True``), single
+threaded (a rule's ``threads`` stay the BLAS threads).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@njit(**_JIT)
+def trilinear_lookup(values: np.ndarray, shape: np.ndarray, origin: np.ndarray, spacing: float,
+                     points: np.ndarray, want_gradient: bool):
+    """Trilinear interpolation of a grid ``values`` (flat, C order of ``shape``; node (i, j, k) at
+    ``origin + spacing (i, j, k)``) at ``points`` (n, 3); outside the grid the value at the nearest
+    grid point plus the distance to the grid. Returns the values (n,) and, if ``want_gradient``,
+    their derivative (n, 3) (else an empty (0, 3) array)."""
+    n = points.shape[0]
+    out = np.empty(n)
+    grad = np.empty((n if want_gradient else 0, 3))
+    inv = 1.0 / spacing
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    sx, sy = ny * nz, nz
+    u = np.empty(3)
+    f = np.empty(3)
+    i0 = np.empty(3, dtype=np.int64)
+    upper = np.empty(3)
+    upper[0], upper[1], upper[2] = nx - 1, ny - 1, nz - 1
+    b = np.empty(3)
+    for p in range(n):
+        for a in range(3):
+            u[a] = (points[p, a] - origin[a]) * inv
+            c = u[a]
+            if c < 0.0:
+                c = 0.0
+            elif c > upper[a]:
+                c = upper[a]
+            b[a] = u[a] - c
+            k = int(c)
+            if k > int(upper[a]) - 1:
+                k = int(upper[a]) - 1
+            i0[a] = k
+            f[a] = c - k
+        # (x^2 + z^2) + y^2: the order numpy's einsum sums the three squares in
+        outside_m = np.sqrt((b[0] * b[0] + b[2] * b[2]) + b[1] * b[1]) * spacing
+        flat = (i0[0] * ny + i0[1]) * nz + i0[2]
+        c000, c001 = values[flat], values[flat + 1]
+        c010, c011 = values[flat + sy], values[flat + sy + 1]
+        c100, c101 = values[flat + sx], values[flat + sx + 1]
+        c110, c111 = values[flat + sx + sy], values[flat + sx + sy + 1]
+        fx, fy, fz = f[0], f[1], f[2]
+        c00 = c000 + fx * (c100 - c000)
+        c01 = c001 + fx * (c101 - c001)
+        c10 = c010 + fx * (c110 - c010)
+        c11 = c011 + fx * (c111 - c011)
+        c0 = c00 + fy * (c10 - c00)
+        c1 = c01 + fy * (c11 - c01)
+        out[p] = c0 + fz * (c1 - c0) + outside_m
+        if want_gradient:
+            d0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000))
+            d1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001))
+            gy0, gy1 = c10 - c00, c11 - c01
+            grad[p, 0] = (d0 + fz * (d1 - d0)) / spacing
+            grad[p, 1] = (gy0 + fz * (gy1 - gy0)) / spacing
+            grad[p, 2] = (c1 - c0) / spacing
+    return out, grad
+
+
+@njit(**_JIT)
+def newton_eberly(sq: np.ndarray, weighted: np.ndarray, t: np.ndarray):
+    """Eberly's Newton iteration on f(t) = prod_i (t + a_i^2)^2 - sum_i a_i^2 u_i^2
+    prod_{j != i} (t + a_j^2)^2 for each row: ``sq`` (n, 2 or 3) the a_i^2, ``weighted`` the
+    a_i^2 u_i^2, ``t`` (n,) the start. At most 64 steps, stop when |f| < 1e-9. Returns the
+    factors t + a_i^2 (n, axes) of the last evaluation and whether each row converged."""
+    n, nax = sq.shape
+    out = np.empty((n, nax))
+    conv = np.zeros(n, dtype=np.bool_)
+    for r in range(n):
+        tr = t[r]
+        for _ in range(64):
+            if nax == 3:
+                P, Q, R = tr + sq[r, 0], tr + sq[r, 1], tr + sq[r, 2]
+                P2, Q2, R2 = P * P, Q * Q, R * R
+                fv = P2 * Q2 * R2 - weighted[r, 0] * Q2 * R2 - weighted[r, 1] * P2 * R2 - weighted[r, 2] * P2 * Q2
+                out[r, 0], out[r, 1], out[r, 2] = P, Q, R
+            else:
+                P, Q = tr + sq[r, 0], tr + sq[r, 1]
+                R = 0.0
+                P2, Q2 = P * P, Q * Q
+                fv = P2 * Q2 - weighted[r, 0] * Q2 - weighted[r, 1] * P2
+                out[r, 0], out[r, 1] = P, Q
+            if abs(fv) < 1e-9:
+                conv[r] = True
+                break
+            if nax == 3:
+                PQ, PR, QR = P * Q, P * R, Q * R
+                PQR = PQ * R
+                fp = 2.0 * (PQR * (QR + PR + PQ) - weighted[r, 0] * QR * (Q + R) - weighted[r, 1] * PR * (P + R)
+                            - weighted[r, 2] * PQ * (P + Q))
+            else:
+                fp = 2.0 * (P * Q * (P + Q) - weighted[r, 0] * Q - weighted[r, 1] * P)
+            tr = tr - fv / fp
+    return out, conv
+
+
+@njit(**_JIT)
+def _tangent_residuals(R, d1, P, A2, VS, V4, E):
+    """calcTangentPoint's four residuals into ``E`` (4,), returns their sum of squares."""
+    nr0, nr1, nr2 = 2.0 * R[0] / A2[0], 2.0 * R[1] / A2[1], 2.0 * R[2] / A2[2]
+    E[0] = VS[0] * R[0] + VS[1] * R[1] + VS[2] * R[2] + V4
+    E[1] = -1.0 + R[0] * R[0] / A2[0] + R[1] * R[1] / A2[1] + R[2] * R[2] / A2[2]
+    E[2] = nr0 * R[0] + nr1 * R[1] + nr2 * R[2] + d1
+    E[3] = nr0 * P[0] + nr1 * P[1] + nr2 * P[2] + d1
+    return E[0] * E[0] + E[1] * E[1] + E[2] * E[2] + E[3] * E[3]
+
+
+@njit(**_JIT)
+def _solve4(M, b, x):
+    """x = M^-1 b for a 4 x 4 system (Gaussian elimination, partial pivoting; the pseudo-inverse
+    where a pivot vanishes). ``M`` and ``b`` are overwritten."""
+    for c in range(4):
+        piv = c
+        for r in range(c + 1, 4):
+            if abs(M[r, c]) > abs(M[piv, c]):
+                piv = r
+        if M[piv, c] == 0.0:
+            return False
+        if piv != c:
+            for k in range(4):
+                M[c, k], M[piv, k] = M[piv, k], M[c, k]
+            b[c], b[piv] = b[piv], b[c]
+        for r in range(c + 1, 4):
+            m = M[r, c] / M[c, c]
+            for k in range(c, 4):
+                M[r, k] -= m * M[c, k]
+            b[r] -= m * b[c]
+    for c in range(3, -1, -1):
+        s = b[c]
+        for k in range(c + 1, 4):
+            s -= M[c, k] * x[k]
+        x[c] = s / M[c, c]
+    return True
+
+
+@njit(**_JIT)
+def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: np.ndarray, V4: np.ndarray,
+                             p1m: np.ndarray) -> np.ndarray:
+    """OpenSim's ``WrapEllipsoid::calcTangentPoint`` damped Gauss-Newton for each row: start
+    points ``R`` (m, 3), end points ``P``, squared radii ``A2``, wrapping planes VS . x + V4 = 0,
+    unit directions ``p1m`` of the end points; all normalised coordinates. Four residuals (in the
+    plane, on the surface, the two tangency conditions); damping alpha from 0.01, x4 while the
+    residual grows, /8 after, then step doubling while it falls; to ssq <= 1e-8 or 50 outer
+    iterations. Returns the tangent points (m, 3)."""
+    m = R.shape[0]
+    out = R.copy()
+    E = np.empty(4)
+    Et = np.empty(4)
+    D = np.zeros((4, 4))
+    D2 = np.empty((4, 4))
+    M = np.empty((4, 4))
+    vvec = np.empty(4)
+    rhs = np.empty(4)
+    sol = np.empty(4)
+    vt = np.empty(4)
+    Rn = np.empty(3)
+    Rt = np.empty(3)
+    for k in range(m):
+        r = out[k]
+        p, a2, vs, v4 = P[k], A2[k], VS[k], V4[k]
+        d1 = -(2.0 * r[0] / a2[0] * r[0] + 2.0 * r[1] / a2[1] * r[1] + 2.0 * r[2] / a2[2] * r[2])
+        ssq = _tangent_residuals(r, d1, p, a2, vs, v4, E)
+        ssqo = ssq
+        alpha = 0.01
+        nit = 0
+        while ssq > 1e-8 and nit < 50:
+            nit += 1
+            for i in range(3):
+                D[i, 0] = vs[i]
+                D[i, 1] = 2.0 * r[i] / a2[i]
+                D[i, 2] = 2.0 * (2.0 * r[i]) / a2[i]
+                D[i, 3] = 2.0 * p[i] / a2[i]
+            D[3, 0], D[3, 1], D[3, 2], D[3, 3] = 0.0, 0.0, 1.0, 1.0
+            dv0, dv1, dv2 = p[0] - r[0], p[1] - r[1], p[2] - r[2]
+            size = np.sqrt(dv0 * dv0 + dv1 * dv1 + dv2 * dv2)
+            pcos = dv0 / size * p1m[k, 0] + dv1 / size * p1m[k, 1] + dv2 / size * p1m[k, 2]
+            dd = 1.0 - pcos ** 100 if pcos > 0.1 else 1.0
+            for i in range(4):
+                s = 0.0
+                for j in range(4):
+                    s += D[i, j] * E[j]
+                vvec[i] = -s
+                for j in range(4):
+                    s2 = 0.0
+                    for l in range(4):
+                        s2 += D[i, l] * D[j, l]
+                    D2[i, j] = s2
+            for i in range(3):
+                Rn[i] = r[i]
+            d1n = d1
+            for i in range(4):
+                vt[i] = 0.0
+            nit2 = 0
+            while ssq >= ssqo and nit2 < 1000:
+                for i in range(4):
+                    for j in range(4):
+                        M[i, j] = D2[i, j]
+                    M[i, i] = D2[i, i] * (1.0 + alpha)
+                    rhs[i] = vvec[i]
+                if not _solve4(M, rhs, sol):
+                    for i in range(4):
+                        for j in range(4):
+                            M[i, j] = D2[i, j]
+                        M[i, i] = D2[i, i] * (1.0 + alpha)
+                    sol[:] = np.linalg.pinv(M) @ vvec
+                for i in range(4):
+                    vt[i] = dd * sol[i] / 16.0
+                for i in range(3):
+                    Rt[i] = Rn[i] + vt[i]
+                d1t = d1n + vt[3]
+                st = _tangent_residuals(Rt, d1t, p, a2, vs, v4, Et)
+                for i in range(3):
+                    Rn[i] = Rt[i]
+                d1n = d1t
+                ssqo = ssq
+                ssq = st
+                alpha = alpha * 4.0
+                nit2 += 1
+            alpha = alpha / 8.0
+            fakt = 0.5
+            nit2 = 0
+            while ssq <= ssqo and nit2 < 1000:
+                fakt = fakt * 2.0
+                for i in range(3):
+                    Rt[i] = Rn[i] + vt[i] * fakt
+                d1t = d1n + vt[3] * fakt
+                st = _tangent_residuals(Rt, d1t, p, a2, vs, v4, Et)
+                for i in range(3):
+                    Rn[i] = Rt[i]
+                d1n = d1t
+                ssqo = ssq
+                ssq = st
+                nit2 += 1
+            for i in range(3):
+                r[i] = Rn[i] - vt[i] * fakt
+            d1 = d1n - vt[3] * fakt
+            ssq = _tangent_residuals(r, d1, p, a2, vs, v4, E)
+            ssqo = ssq
+    return out
