@@ -26,16 +26,25 @@ def test_trilinear_lookup_reproduces_a_linear_field_and_its_gradient():
     assert value[0] == pytest.approx(corner @ slope + offset + 0.005, abs=1e-15)
 
 
-def test_solve4_matches_numpy_and_reports_a_singular_system():
+def test_solve4_matches_numpy_and_the_pseudo_inverse_for_a_null_row():
     rng = np.random.default_rng(0)
     for _ in range(20):
         M = rng.normal(size=(4, 4)) + 4 * np.eye(4)
         b = rng.normal(size=4)
         x = np.empty(4)
-        assert _solve4(M.copy(), b.copy(), x)
+        _solve4(M.copy(), b.copy(), x)
         np.testing.assert_allclose(x, np.linalg.solve(M, b), rtol=1e-12)
-    singular = np.ones((4, 4))
-    assert not _solve4(singular, np.ones(4), np.empty(4))
+    # a symmetric damped normal matrix with a zero row and column (a coordinate the residuals
+    # do not depend on): the pseudo-inverse's solution, that coordinate unchanged
+    D = rng.normal(size=(4, 4))
+    D[1] = 0.0
+    M = D @ D.T
+    M[np.diag_indices(4)] *= 1.01
+    b = D @ rng.normal(size=4)
+    x = np.empty(4)
+    _solve4(M.copy(), b.copy(), x)
+    np.testing.assert_allclose(x, np.linalg.pinv(M) @ b, rtol=1e-10, atol=1e-14)
+    assert x[1] == 0.0
 
 
 def test_newton_eberly_closest_point_on_a_sphere_is_radial():

@@ -130,15 +130,19 @@ def _tangent_residuals(R, d1, P, A2, VS, V4, E):
 
 @njit(**_JIT)
 def _solve4(M, b, x):
-    """x = M^-1 b for a 4 x 4 system (Gaussian elimination, partial pivoting; the pseudo-inverse
-    where a pivot vanishes). ``M`` and ``b`` are overwritten."""
+    """x = M^-1 b for a 4 x 4 system (Gaussian elimination, partial pivoting); ``M`` and ``b``
+    are overwritten. A column without a nonzero pivot gets x = 0: for the symmetric damped
+    normal matrices solved here such a column is a zero row and column, and that is the
+    pseudo-inverse's answer."""
+    null = np.zeros(4, dtype=np.bool_)
     for c in range(4):
         piv = c
         for r in range(c + 1, 4):
             if abs(M[r, c]) > abs(M[piv, c]):
                 piv = r
         if M[piv, c] == 0.0:
-            return False
+            null[c] = True
+            continue
         if piv != c:
             for k in range(4):
                 M[c, k], M[piv, k] = M[piv, k], M[c, k]
@@ -149,11 +153,13 @@ def _solve4(M, b, x):
                 M[r, k] -= m * M[c, k]
             b[r] -= m * b[c]
     for c in range(3, -1, -1):
+        if null[c]:
+            x[c] = 0.0
+            continue
         s = b[c]
         for k in range(c + 1, 4):
             s -= M[c, k] * x[k]
         x[c] = s / M[c, c]
-    return True
 
 
 @njit(**_JIT)
@@ -220,12 +226,7 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
                         M[i, j] = D2[i, j]
                     M[i, i] = D2[i, i] * (1.0 + alpha)
                     rhs[i] = vvec[i]
-                if not _solve4(M, rhs, sol):
-                    for i in range(4):
-                        for j in range(4):
-                            M[i, j] = D2[i, j]
-                        M[i, i] = D2[i, i] * (1.0 + alpha)
-                    sol[:] = np.linalg.pinv(M) @ vvec
+                _solve4(M, rhs, sol)
                 for i in range(4):
                     vt[i] = dd * sol[i] / 16.0
                 for i in range(3):
@@ -290,3 +291,64 @@ def polyline_lengths(rotations: np.ndarray, translations: np.ndarray, local: np.
                 px, py, pz = gx, gy, gz
             out[s, i] = total + constant_m[i]
     return out
+
+
+@njit(**_JIT)
+def _horner(c: np.ndarray, u: float) -> float:
+    out = c[c.shape[0] - 1]
+    for k in range(c.shape[0] - 2, -1, -1):
+        out = out * u + c[k]
+    return out
+
+
+@njit(**_JIT)
+def bezier_locate(cx: np.ndarray, dcx: np.ndarray, ends: np.ndarray, x: np.ndarray):
+    """Section index and Bezier parameter u with x(u) = x for each x inside the domain of a chain
+    of quintic Bezier sections (power coefficients ``cx`` (S, 6) of x(u), ``dcx`` (S, 5) of
+    dx/du, section ends ``ends`` (S,)): 10 bisection steps, then 8 safeguarded Newton steps, then
+    the best of u and the bracket ends
+    (:meth:`kneeflow.ms.muscle_model.SmoothSegmentedCurve._locate`)."""
+    n = x.shape[0]
+    S = ends.shape[0]
+    index = np.empty(n, dtype=np.int64)
+    u_out = np.empty(n)
+    for p in range(n):
+        xp = x[p]
+        i = 0
+        while i < S and ends[i] <= xp:          # searchsorted(ends, x, side="right")
+            i += 1
+        if i > S - 1:
+            i = S - 1
+        c, dc = cx[i], dcx[i]
+        lo, hi = 0.0, 1.0
+        for _ in range(10):
+            mid = 0.5 * (lo + hi)
+            if _horner(c, mid) < xp:
+                lo = mid
+            else:
+                hi = mid
+        u = 0.5 * (lo + hi)
+        for _ in range(8):
+            f = _horner(c, u) - xp
+            df = _horner(dc, u)
+            if f < 0:
+                lo = u
+            if f > 0:
+                hi = u
+            step = f / df if df > 0 else 0.0
+            un = u - step
+            if not ((un >= lo) and (un <= hi)) or df <= 0:
+                u = 0.5 * (lo + hi)
+            else:
+                u = un
+        best = u
+        fbest = abs(_horner(c, u) - xp)
+        fc = abs(_horner(c, lo) - xp)
+        if fc < fbest:
+            best, fbest = lo, fc
+        fc = abs(_horner(c, hi) - xp)
+        if fc < fbest:
+            best, fbest = hi, fc
+        index[p] = i
+        u_out[p] = best
+    return index, u_out

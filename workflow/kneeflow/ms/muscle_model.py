@@ -74,6 +74,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import InputError
+from ..kernels import bezier_locate
 
 __all__ = [
     "SmoothSegmentedCurve", "quintic_corner_control_points", "millard_active_force_length_curve",
@@ -188,46 +189,22 @@ class SmoothSegmentedCurve:
         self._dcx = self._cx[:, 1:] * k                            # (S, 5) d/du coefficients
         self._dcy = self._cy[:, 1:] * k
         self._ends = self.ctrl_x[:, 5]
+        self._cx_c, self._dcx_c = np.ascontiguousarray(self._cx), np.ascontiguousarray(self._dcx)
+        self._ends_c = np.ascontiguousarray(self._ends)
 
     @property
     def domain(self) -> tuple[float, float]:
         return self.ctrl_x[0, 0], self.ctrl_x[-1, 5]
 
     def _locate(self, x: np.ndarray):
-        """Section index and Bezier parameter u of each x inside the domain."""
-        idx = np.minimum(np.searchsorted(self._ends, x, side="right"), len(self._ends) - 1)
-        cx = self._cx[idx]
-        dcx = self._dcx[idx]
-        lo = np.zeros_like(x)
-        hi = np.ones_like(x)
-        # x(u) is monotone non-decreasing on every segment (control points are ordered in x):
-        # a few bisection steps bracket the root, then safeguarded Newton converges quadratically.
-        for _ in range(10):
-            mid = 0.5 * (lo + hi)
-            below = _horner(cx, mid) < x
-            lo = np.where(below, mid, lo)
-            hi = np.where(below, hi, mid)
-        u = 0.5 * (lo + hi)
-        for _ in range(8):
-            f = _horner(cx, u) - x
-            df = _horner(dcx, u)
-            lo = np.where(f < 0, u, lo)
-            hi = np.where(f > 0, u, hi)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step = np.where(df > 0, f / df, 0.0)
-            un = u - step
-            bad = ~((un >= lo) & (un <= hi)) | (df <= 0)
-            u = np.where(bad, 0.5 * (lo + hi), un)
-        # a root on a bracket end (x on a segment junction, u = 0 or 1) is approached only by
-        # bisection above: take whichever of u, lo, hi fits best
-        best = u
-        fbest = np.abs(_horner(cx, u) - x)
-        for cand in (lo, hi):
-            fc = np.abs(_horner(cx, cand) - x)
-            better = fc < fbest
-            best = np.where(better, cand, best)
-            fbest = np.where(better, fc, fbest)
-        return idx, best
+        """Section index and Bezier parameter u of each x inside the domain. x(u) is monotone
+        non-decreasing on every segment (control points are ordered in x): a few bisection steps
+        bracket the root, then safeguarded Newton converges quadratically; a root on a bracket end
+        (x on a segment junction, u = 0 or 1) is approached only by bisection, so the best of u and
+        the bracket ends is taken (:func:`kneeflow.kernels.bezier_locate`)."""
+        flat = np.ascontiguousarray(x, dtype=float).reshape(-1)
+        idx, u = bezier_locate(self._cx_c, self._dcx_c, self._ends_c, flat)
+        return idx.reshape(np.shape(x)), u.reshape(np.shape(x))
 
     def __call__(self, x) -> np.ndarray:
         x = np.asarray(x, float)
