@@ -81,39 +81,48 @@ def trilinear_lookup(values: np.ndarray, shape: np.ndarray, origin: np.ndarray, 
 
 
 @njit(**_JIT)
+def _eberly_factors(a2, b2, c2, wa, wb, wc, three, t):
+    """Eberly's Newton iteration from ``t`` on f(t) = prod_i (t + a_i^2)^2 - sum_i w_i
+    prod_{j != i} (t + a_j^2)^2 (a_i^2 = a2, b2, c2; w_i = a_i^2 u_i^2; two axes unless
+    ``three``): at most 64 steps, stop when |f| < 1e-9. Returns the factors t + a_i^2 of the last
+    evaluation (R = 0 with two axes) and whether it stopped on |f|."""
+    P = Q = R = np.nan
+    for _ in range(64):
+        if three:
+            P, Q, R = t + a2, t + b2, t + c2
+            P2, Q2, R2 = P * P, Q * Q, R * R
+            fv = P2 * Q2 * R2 - wa * Q2 * R2 - wb * P2 * R2 - wc * P2 * Q2
+        else:
+            P, Q, R = t + a2, t + b2, 0.0
+            P2, Q2 = P * P, Q * Q
+            fv = P2 * Q2 - wa * Q2 - wb * P2
+        if abs(fv) < 1e-9:
+            return P, Q, R, True
+        if three:
+            PQ, PR, QR = P * Q, P * R, Q * R
+            PQR = PQ * R
+            fp = 2.0 * (PQR * (QR + PR + PQ) - wa * QR * (Q + R) - wb * PR * (P + R) - wc * PQ * (P + Q))
+        else:
+            fp = 2.0 * (P * Q * (P + Q) - wa * Q - wb * P)
+        t = t - fv / fp
+    return P, Q, R, False
+
+
+@njit(**_JIT)
 def newton_eberly(sq: np.ndarray, weighted: np.ndarray, t: np.ndarray):
-    """Eberly's Newton iteration on f(t) = prod_i (t + a_i^2)^2 - sum_i a_i^2 u_i^2
-    prod_{j != i} (t + a_j^2)^2 for each row: ``sq`` (n, 2 or 3) the a_i^2, ``weighted`` the
-    a_i^2 u_i^2, ``t`` (n,) the start. At most 64 steps, stop when |f| < 1e-9. Returns the
-    factors t + a_i^2 (n, axes) of the last evaluation and whether each row converged."""
+    """:func:`_eberly_factors` for each row: ``sq`` (n, 2 or 3) the a_i^2, ``weighted`` the
+    a_i^2 u_i^2, ``t`` (n,) the starts. Returns the factors (n, axes) and whether each row converged."""
     n, nax = sq.shape
     out = np.empty((n, nax))
     conv = np.zeros(n, dtype=np.bool_)
+    three = nax == 3
     for r in range(n):
-        tr = t[r]
-        for _ in range(64):
-            if nax == 3:
-                P, Q, R = tr + sq[r, 0], tr + sq[r, 1], tr + sq[r, 2]
-                P2, Q2, R2 = P * P, Q * Q, R * R
-                fv = P2 * Q2 * R2 - weighted[r, 0] * Q2 * R2 - weighted[r, 1] * P2 * R2 - weighted[r, 2] * P2 * Q2
-                out[r, 0], out[r, 1], out[r, 2] = P, Q, R
-            else:
-                P, Q = tr + sq[r, 0], tr + sq[r, 1]
-                R = 0.0
-                P2, Q2 = P * P, Q * Q
-                fv = P2 * Q2 - weighted[r, 0] * Q2 - weighted[r, 1] * P2
-                out[r, 0], out[r, 1] = P, Q
-            if abs(fv) < 1e-9:
-                conv[r] = True
-                break
-            if nax == 3:
-                PQ, PR, QR = P * Q, P * R, Q * R
-                PQR = PQ * R
-                fp = 2.0 * (PQR * (QR + PR + PQ) - weighted[r, 0] * QR * (Q + R) - weighted[r, 1] * PR * (P + R)
-                            - weighted[r, 2] * PQ * (P + Q))
-            else:
-                fp = 2.0 * (P * Q * (P + Q) - weighted[r, 0] * Q - weighted[r, 1] * P)
-            tr = tr - fv / fp
+        c2 = sq[r, 2] if three else 0.0
+        wc = weighted[r, 2] if three else 0.0
+        P, Q, R, conv[r] = _eberly_factors(sq[r, 0], sq[r, 1], c2, weighted[r, 0], weighted[r, 1], wc, three, t[r])
+        out[r, 0], out[r, 1] = P, Q
+        if three:
+            out[r, 2] = R
     return out, conv
 
 
@@ -352,3 +361,100 @@ def bezier_locate(cx: np.ndarray, dcx: np.ndarray, ends: np.ndarray, x: np.ndarr
         index[p] = i
         u_out[p] = best
     return index, u_out
+
+
+# ---------------------------------------------------------------------------------------------
+# closest point on an ellipsoid for one point (the scalar form of
+# kneeflow.ms.wrapping.ellipsoid_closest_point with the automatic 2-D reduction; ``roundoff``
+# is that module's ROUNDOFF_ERROR)
+# ---------------------------------------------------------------------------------------------
+
+
+@njit(**_JIT)
+def _closest_point_to_ellipse(a, b, u, v, roundoff):
+    """WrapEllipsoid::closestPointToEllipse: closest point (x, y) of (x/a)^2 + (y/b)^2 = 1 to (u, v)."""
+    a2, b2 = a * a, b * b
+    near_x = abs(u) <= roundoff
+    near_y = abs(v) <= roundoff
+    if near_x and near_y:
+        if a < b:
+            return (-a if u < 0.0 else a), v
+        return u, (-b if v < 0.0 else b)
+    if near_x:
+        if a >= b or abs(v) >= b - a2 / b:
+            return u, (b if v >= 0.0 else -b)
+        y = b2 * v / (b2 - a2)
+        ydb = y / b
+        return a * np.sqrt(abs(1.0 - ydb * ydb)), y
+    if near_y:
+        if b >= a or abs(u) >= a - b2 / a:
+            return (a if u >= 0.0 else -a), v
+        x = a2 * u / (a2 - b2)
+        xda = x / a
+        return x, b * np.sqrt(abs(1.0 - xda * xda))
+    inside = (u / a) ** 2 + (v / b) ** 2 < 1.0
+    t = 0.0 if inside else max(a, b) * np.sqrt(u * u + v * v)
+    P, Q, _, _ = _eberly_factors(a2, b2, 0.0, a2 * u * u, b2 * v * v, 0.0, False, t)
+    return a2 * u / P, b2 * v / Q
+
+
+@njit(**_JIT)
+def _ellipsoid_closest_point(a, p, out, roundoff):
+    """Closest point ``out`` (3,) on (x/a0)^2 + (y/a1)^2 + (z/a2)^2 = 1 to ``p``: OpenSim's 2-D
+    reduction where a coordinate is within 2e-13 of zero (the cross-section with the smallest
+    radii sum), else Eberly's 3-D Newton iteration. Returns False (``out`` untouched) where that
+    does not converge in 64 steps."""
+    spec = -1
+    best = np.inf
+    for i in range(3):
+        if abs(p[i]) <= roundoff:
+            s = a[(i + 1) % 3] + a[(i + 2) % 3]
+            if best > s:
+                spec, best = i, s
+    if spec >= 0:
+        ia, ib = (spec + 1) % 3, (spec + 2) % 3
+        xa, xb = _closest_point_to_ellipse(a[ia], a[ib], p[ia], p[ib], roundoff)
+        out[spec], out[ia], out[ib] = p[spec], xa, xb
+        return True
+    u, v, w = p[0], p[1], p[2]
+    A0, B0, C0 = a[0], a[1], a[2]
+    a2, b2, c2 = A0 * A0, B0 * B0, C0 * C0
+    wa, wb, wc = a2 * u * u, b2 * v * v, c2 * w * w
+    inside = (u / A0) ** 2 + (v / B0) ** 2 + (w / C0) ** 2 < 1.0
+    t = 0.0 if inside else max(max(A0, B0), C0) * np.sqrt(u * u + v * v + w * w)
+    P, Q, R, converged = _eberly_factors(a2, b2, c2, wa, wb, wc, True, t)
+    if converged:
+        out[0], out[1], out[2] = a2 * u / P, b2 * v / Q, c2 * w / R
+    return converged
+
+
+@njit(**_JIT)
+def ellipsoid_fan_direction(r1: np.ndarray, r1r2: np.ndarray, radii: np.ndarray, fallback: np.ndarray,
+                            samples: int, roundoff: float) -> np.ndarray:
+    """The hybrid wrap method's "fan" (``WrapEllipsoid::wrapLine``): for each chord r1 -> r1 + r1r2
+    (m, 3; normalised coordinates, radii (m, 3)), the unit mean of the unit directions from the
+    chord samples t = 1/N .. (N - 2)/N (N = ``samples``) to their closest points on the
+    ellipsoid; a sample whose closest point does not converge keeps the previous sample's
+    (``fallback`` (m, 3) for the first)."""
+    m = r1.shape[0]
+    out = np.zeros((m, 3))
+    sv = np.empty(3)
+    c = np.empty(3)
+    for k in range(m):
+        c[0], c[1], c[2] = fallback[k, 0], fallback[k, 1], fallback[k, 2]
+        s0 = s1 = s2 = 0.0
+        for j in range(1, samples - 1):
+            t = j / samples
+            for i in range(3):
+                sv[i] = r1[k, i] + t * r1r2[k, i]
+            _ellipsoid_closest_point(radii[k], sv, c, roundoff)
+            d0, d1, d2 = c[0] - sv[0], c[1] - sv[1], c[2] - sv[2]
+            size = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if size > 0.0:
+                s0 += d0 / size
+                s1 += d1 / size
+                s2 += d2 / size
+        size = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+        if size > 0.0:
+            out[k, 0], out[k, 1], out[k, 2] = s0 / size, s1 / size, s2 / size
+    return out

@@ -68,7 +68,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels import ellipsoid_tangent_points, newton_eberly
+from ..kernels import ellipsoid_fan_direction, ellipsoid_tangent_points, newton_eberly
 
 __all__ = [
     "NO_WRAP", "INSIDE_RADIUS", "WRAPPED", "MANDATORY_WRAP", "WRAP_ERROR", "METHODS",
@@ -476,27 +476,11 @@ def _ellipsoid_surface_path(r1, r2, a, vs, vs4, far, factor, want_points, need_e
 
 
 def _fan_c1(r1, r1r2, a, frans_c1_axis0):
-    """The hybrid method's "fan": average direction from chord samples to their closest points."""
-    m = r1.shape[0]
-    tt = np.arange(1, NUM_FAN_SAMPLES - 1) / NUM_FAN_SAMPLES            # 298 samples
-    v_sum = np.zeros((m, 3))
-    per = max(1, 200000 // tt.size)
-    for start in range(0, m, per):
-        sl = slice(start, start + per)
-        k = r1[sl].shape[0]
-        sv = r1[sl][:, None, :] + tt[None, :, None] * r1r2[sl][:, None, :]      # (k, 298, 3)
-        flat = sv.reshape(-1, 3)
-        aa = np.repeat(a[sl], tt.size, axis=0)
-        c = ellipsoid_closest_point(aa, flat).reshape(k, tt.size, 3)
-        bad = ~np.isfinite(c[..., 0])
-        if bad.any():                      # OpenSim keeps the previous sample's output
-            for j in range(tt.size):
-                rows = bad[:, j]
-                if rows.any():
-                    c[rows, j] = c[rows, j - 1] if j > 0 else frans_c1_axis0[sl][rows]
-        v = _unit(c - sv)
-        v_sum[sl] = v.sum(axis=1)
-    return _unit(v_sum)
+    """The hybrid method's "fan": average direction from chord samples to their closest points
+    (:func:`kneeflow.kernels.ellipsoid_fan_direction`, ``NUM_FAN_SAMPLES``)."""
+    contiguous = lambda x: np.ascontiguousarray(x, dtype=float)
+    return ellipsoid_fan_direction(contiguous(r1), contiguous(r1r2), contiguous(a), contiguous(frans_c1_axis0),
+                                   NUM_FAN_SAMPLES, ROUNDOFF_ERROR)
 
 
 def wrap_ellipsoid(p1, p2, radii, quadrant="all", method="hybrid", want_points=False) -> WrapSolution:
