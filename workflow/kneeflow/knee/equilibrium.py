@@ -33,12 +33,12 @@ and ``moment_tol_nm`` (N m, rotations).
 
 from __future__ import annotations
 
+import functools
+import logging
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
-
-import logging
-import os
 
 from ..ms.kinematics import rigid_inverse
 from .ligaments import ligament_energy, ligament_force_derivative
@@ -252,14 +252,19 @@ class _Evaluator:
             out.append(H)
         return out
 
-    def _geometric_stiffness(self, q: np.ndarray, F: np.ndarray, Fm: np.ndarray) -> np.ndarray:
+    def _geometric_stiffness(self, q: np.ndarray, F: np.ndarray, Fm: np.ndarray):
         """sum_p T_p d2L_p/dq2 over the paths (d2L/dq2 from :meth:`_path_hessians`, kept within
-        ``settings.hessian_reuse_rad`` of flexion: they change slowly), with the tensions at q. This is what holds e.g. a patella pulled by fixed muscle
-        tensions (a tension turning with the body it pulls)."""
+        ``settings.hessian_reuse_rad`` of flexion: they change slowly), with the tensions at q,
+        as a function computing it (the path hessians are taken now, the sum when called). This
+        is what holds e.g. a patella pulled by fixed muscle tensions (a tension turning with the
+        body it pulls)."""
         if self._hessians is None or not self.frozen:
             self._hessians = self._path_hessians(q)
             self._hessian_flexion = self.flexion
-        H_lig, H_mus = self._hessians
+        return functools.partial(self._tension_hessian_sum, self._hessians, F, Fm)
+
+    def _tension_hessian_sum(self, hessians, F: np.ndarray, Fm: np.ndarray) -> np.ndarray:
+        H_lig, H_mus = hessians
         if self.frozen:
             return np.einsum("p,pij->ij", F, H_lig) + np.einsum("p,pij->ij", Fm, H_mus)
         knee = self.knee
@@ -281,7 +286,8 @@ class _Evaluator:
         return force
 
     def evaluate(self, q: np.ndarray, tangent: bool = True):
-        """Residual g (11,), tangent K (11, 11) or None, and the state at q."""
+        """Residual g (11,), tangent (a :class:`_Tangent`: K (11, 11) when called, computed then;
+        None without ``tangent``), and the state at q."""
         knee, h = self.knee, self.settings.step
         n = len(q)
         # the pose and its central-difference neighbours (+h, -h per coordinate): the residual
@@ -310,13 +316,13 @@ class _Evaluator:
         # muscle work relative to the solve's start (a constant offset would swamp the tolerance)
         energy = strain_energy + float(Fm @ (Lm[0] - self.muscle_reference_lengths))
         elastic_energy = strain_energy
-        K = None
+        K = _Tangent() if tangent else None
         if tangent:
             dF = ligament_force_derivative(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                            knee.strands.transition_strain)
-            K = (dL * dF) @ dL.T
+            K.add(lambda: (dL * dF) @ dL.T)
             if self.settings.geometric_stiffness:
-                K += self._geometric_stiffness(q, F, Fm)
+                K.add(self._geometric_stiffness(q, F, Fm))
         # contact: generalized force from the triangle forces at q, tangent from the perturbed poses
         contacts = {}
         # the contact terms depend on q only: a refreeze re-evaluates the same q with new paths,
@@ -325,27 +331,24 @@ class _Evaluator:
         cached = self._contact_terms if self._contact_terms is not None and self._contact_terms[0] == key else None
         terms = {}
         for pair in knee.contacts:
-            hit = cached[1].get(pair.name) if cached is not None else None
-            if hit is not None and tangent and hit[3] is not None and hit[4] is None:
-                hit = None                   # evaluated without the tangent that is wanted now
-            if hit is not None:
-                result, contact_energy, Qc, M, Kc = hit
-            else:
+            entry = cached[1].get(pair.name) if cached is not None else None
+            if entry is None:
                 Xc = poses[pair.casting_body] @ pair.casting_in_body
                 Xt = poses[pair.target_body] @ pair.target_in_body
                 X = np.einsum("nij,njk->nik", rigid_inverse(Xt), Xc)     # casting -> target, per row
                 result = pair.model.evaluate(X[0])
-                contact_energy = _contact_energy(pair.model, result)
                 A = (X[1::2] - X[2::2]) / (2 * h)                         # dX/dq_i (11, 4, 4)
                 Qc, M = _contact_virtual_work(X[0], A, result)
-                Kc = _contact_tangent(pair.model, result, X, A, h) if tangent and M is not None else None
-            terms[pair.name] = (result, contact_energy, Qc, M, Kc)
+                # result, energy, Q, moment matrix, tangent (made when first asked for), X, dX/dq
+                entry = [result, _contact_energy(pair.model, result), Qc, M, None, X, A]
+            result, contact_energy, Qc, M = entry[:4]
+            terms[pair.name] = entry
             contacts[pair.name] = result
             energy += contact_energy
             elastic_energy += contact_energy
             g -= Qc
             if tangent and M is not None:
-                K += Kc
+                K.add(functools.partial(_cached_contact_tangent, pair.model, entry, h))
         self._contact_terms = (key, terms)
         # gravity: Q_g = sum_b m_b g . dc_b/dq
         if self.loads.gravity and self.masses:
@@ -380,7 +383,7 @@ class _Evaluator:
                 g -= load.force(float(v[0])) * dv
                 energy += 0.5 * load.stiffness * float(v[0] - load.target) ** 2 - load.constant * float(v[0])
                 if tangent and load.stiffness:
-                    K += load.stiffness * np.outer(dv, dv)
+                    K.add(load.stiffness * np.outer(dv, dv))
         for name, value in self.loads.generalized_n.items():
             if name not in self.index:       # the prescribed flexion's: see flexion_generalized_force
                 continue
@@ -408,6 +411,36 @@ class _Evaluator:
     def converged(self, g: np.ndarray, factor: float = 1.0) -> bool:
         tol = np.where(self.rotational, self.settings.moment_tol_nm, self.settings.force_tol_n)
         return bool(np.all(np.abs(g) <= factor * tol))
+
+
+class _Tangent:
+    """The tangent K of one evaluation, computed when first called: the sum, in the order added,
+    of its terms (arrays, or functions returning them). A solve's last evaluation, whose residual
+    is within tolerance, never needs it."""
+
+    def __init__(self):
+        self.terms: list = []
+        self.value: np.ndarray | None = None
+
+    def add(self, term) -> None:
+        self.terms.append(term)
+
+    def __call__(self) -> np.ndarray:
+        if self.value is None:
+            K = None
+            for term in self.terms:
+                part = term() if callable(term) else term
+                K = part.copy() if K is None else K + part
+            self.value = K
+        return self.value
+
+
+def _cached_contact_tangent(model, entry: list, h: float) -> np.ndarray:
+    """The contact tangent of a cached contact evaluation (``entry`` of ``_Evaluator.evaluate``),
+    computed once."""
+    if entry[4] is None:
+        entry[4] = _contact_tangent(model, entry[0], entry[5], entry[6], h)
+    return entry[4]
 
 
 def _contact_energy(model, result) -> float:
@@ -594,7 +627,8 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             refreeze()               # the frozen problem is solved: check the true residual
             if ev.converged(g):
                 break
-        diag = np.abs(np.diag(K))
+        Kq = K()                       # the tangent at q
+        diag = np.abs(np.diag(Kq))
         floor = np.zeros_like(diag)
         for kind in (True, False):
             sel = ev.rotational == kind
@@ -604,7 +638,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         accepted = False
         for _ in range(0 if residual_mode else 16):
             try:
-                step = -np.linalg.solve(K + mu * D, g)
+                step = -np.linalg.solve(Kq + mu * D, g)
             except np.linalg.LinAlgError:
                 mu = max(mu * 10, 1e-6)
                 continue
@@ -634,12 +668,12 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             if accepted:
                 # damping from the gain ratio (Nielsen 1999, IMM-REP-1999-05) of the energy, or of
                 # the residual norm where the energy is flat to round-off
-                predicted = -(g @ dq + 0.5 * dq @ K @ dq)
+                predicted = -(g @ dq + 0.5 * dq @ Kq @ dq)
                 if decrease < -roundoff and predicted > 0:
                     rho = -decrease / predicted
                 else:
                     n0, n1 = ev.scaled_norm(g) ** 2, ev.scaled_norm(g_new) ** 2
-                    model = n0 - ev.scaled_norm(g + K @ dq) ** 2
+                    model = n0 - ev.scaled_norm(g + Kq @ dq) ** 2
                     rho = (n0 - n1) / model if model > 0 else 0.5
                 if rho > 0 and fraction == 1.0:
                     mu = max(mu * max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3), 1e-9)
@@ -656,7 +690,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
             # on a faceted target) the potential can be stationary with a residual left; then a
             # Levenberg-Marquardt step on the residual norm itself (Gauss-Newton on g, scaled)
             # (and from then on in this solve: the potential is no guide here)
-            found = _residual_step(ev, q, g, K, limit)
+            found = _residual_step(ev, q, g, K(), limit)
             if found is not None:
                 dq, g, K, state = found
                 q = q + dq
