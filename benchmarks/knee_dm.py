@@ -28,9 +28,13 @@ REPORT_DEG = (0, 30, 60, 90)
 
 
 def run(contact: str, step_deg: float) -> dict:
+    from kneeflow.kernels import warm_up
     from kneeflow.knee.model import knee_from_osim
     from kneeflow.knee.simulate import passive_flexion
 
+    t0 = time.perf_counter()
+    warm_up()                      # the compiled kernels: loaded from the on-disk cache, or compiled
+    kernels_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     knee = knee_from_osim(DM / "DM.osim", contact=contact)
     build_s = time.perf_counter() - t0
@@ -54,7 +58,8 @@ def run(contact: str, step_deg: float) -> dict:
                                       pressure_nodes=int(len(pair.model.nodes)))
     steady = seconds[5:] if len(seconds) > 10 else seconds
     iterations = np.asarray([s.iterations for s in result.states])
-    return {"contact": contact, "model_build_s": build_s, "frames": len(result.states), "step_deg": step_deg,
+    return {"contact": contact, "kernels_load_or_compile_s": kernels_s, "model_build_s": build_s,
+            "frames": len(result.states), "step_deg": step_deg,
             "passive_flexion_s": total_s, "ms_per_frame_mean": 1e3 * float(seconds.mean()),
             "ms_per_frame_max": 1e3 * float(seconds.max()),
             "ms_per_frame_median": 1e3 * float(np.median(seconds)),

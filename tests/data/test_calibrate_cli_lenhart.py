@@ -12,7 +12,8 @@ pytestmark = pytest.mark.realdata
 CONFIG = {"calibration": {
     "derived_meshes": None,                        # the lenhart_derived fixture
     "parameters": [{"bundle": "ACLam", "property": "reference_strain", "relative": [-0.04, 0.04], "sd": 0.02}],
-    "design_points": 3, "refinement_calls": 1, "batch": 1, "workers": 1, "frame_stride": 20, "dofs": ["ap", "ie"]}}
+    "design_points": 3, "refinement_calls": 1, "polish_iterations": 1, "batch": 1, "workers": 1, "frame_stride": 20,
+    "dofs": ["ap", "ie"]}}
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +33,10 @@ def test_calibrate_writes_every_file(lenhart, tmp_path):
                  "--out", str(out), "--config", str(config)])
     assert code == 0
     doe = pd.read_csv(out / "doe.csv")
-    assert len(doe) == 4 and list(doe["phase"]) == ["design"] * 3 + ["refinement"]
+    phases = list(doe["phase"])
+    # one polish step of the one parameter: the best point again, its Jacobian column, two trial steps
+    assert phases[:4] == ["design"] * 3 + ["refinement"] and 1 <= phases.count("polish") <= 4
+    assert len(phases) == 4 + phases.count("polish")
     assert {"ACLam.reference_strain", "objective", "ap_rms_mm", "ie_rms_deg", "wall_s", "status"} <= set(doe.columns)
     calibrated = yaml.safe_load((out / "calibrated.yaml").read_text())
     assert calibrated["objective"] == pytest.approx(doe["objective"].min())

@@ -19,7 +19,8 @@ def _config(tmp_path, upper):
                 "derived_meshes": {"lenhart2015-R-femur-cartilage.stl": {
                     "offset_of": "lenhart2015-R-femur-subchondral-bone.stl", "offset_m": 0.002}},
                 "parameters": [{"bundle": "ACLam", "property": "reference_strain", "lower": -0.05, "upper": upper}],
-                "design_points": 2, "refinement_calls": 0, "frame_stride": 30, "gravity": False}}
+                "design_points": 2, "refinement_calls": 0, "polish_iterations": 0, "frame_stride": 30,
+                "gravity": False}}
 
 
 def _snakemake(repo, tmp_path, *extra):

@@ -135,8 +135,11 @@ def test_demo_calibration_recovers_the_hidden_truth(workdir):
     assert validation["identifiable"], validation["parameters"]
     assert validation["identifiable_recovered"], {k: validation["parameters"][k] for k in validation["identifiable"]}
     assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
-    doe = (workdir / "results" / "demo" / "calibration" / "doe.csv").read_text().splitlines()
-    assert len(doe) == 1 + 64 + 30
+    import pandas as pd
+
+    phases = list(pd.read_csv(workdir / "results" / "demo" / "calibration" / "doe.csv")["phase"])
+    assert phases.count("design") == 64 and phases.count("refinement") == 30
+    assert len(phases) == 94                   # no polish by default
     assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8
 
 

@@ -6,7 +6,8 @@ measured trial, its loads and the parameter space, and returns a :class:`Calibra
 
 1. a maximin Latin hypercube of ``design_points`` points, each a simulation of the trial
    (:func:`~kneeflow.calibrate.trial.simulate_trial`) scored by the weighted RMS of the chosen DOFs;
-2. ``refinement_calls`` Gaussian-process / expected-improvement evaluations seeded with the design;
+2. ``refinement_calls`` Gaussian-process / expected-improvement evaluations seeded with the design,
+   then ``polish_iterations`` Levenberg-Marquardt steps from the best point (a local minimum);
 3. sensitivity: the best point re-run at +-1 sd of each parameter (clipped to its bounds), the
    change of each DOF's RMS and of the peak contact and bundle forces;
 4. the calibration space: the best point with the ACL bundles and with the PCL bundles removed
@@ -26,8 +27,8 @@ import pandas as pd
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
 from .identifiability import parameter_identifiability, sensitivity_jacobian
-from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, refine,
-                     timed_call)
+from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, polish,
+                     refine, timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
 from .trial import DOFS, TrialLoads, kinematic_error, model_kinematics, simulate_trial
@@ -39,6 +40,7 @@ log = logging.getLogger("kneeflow.calibrate")
 class CalibrationSettings:
     design_points: int = 64
     refinement_calls: int = 30
+    polish_iterations: int = 0                       # Levenberg-Marquardt steps after the refinement (0: none)
     batch: int = 2
     seed: int = 0
     workers: int = 1
@@ -57,6 +59,15 @@ def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: 
     knee = apply_parameters(cached_knee(spec), values)
     result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
     return kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None)
+
+
+def evaluate_residuals(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
+                       settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None) -> dict:
+    """:func:`evaluate` with the weighted residual vector (``residuals``) the polish works on."""
+    knee = apply_parameters(cached_knee(spec), values)
+    result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
+    return kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None,
+                           residuals=True)
 
 
 @dataclass
@@ -143,6 +154,12 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
         if settings.refinement_calls:
             evaluations += refine(function, parameters, evaluations, settings.refinement_calls, settings.batch,
                                   settings.seed, settings.workers, progress, pool)
+            check_failures(evaluations, settings.max_failed_fraction)
+        if settings.polish_iterations:
+            residual_function = functools.partial(evaluate_residuals, spec=spec, measured=measured, loads=loads,
+                                                  settings=settings, equilibrium=equilibrium)
+            evaluations += polish(residual_function, parameters, best(evaluations).values,
+                                  settings.polish_iterations, settings.workers, progress, pool)
             check_failures(evaluations, settings.max_failed_fraction)
         found = best(evaluations)
         # the runs after the search, in the same pool: the initial (nominal) and calibrated models,

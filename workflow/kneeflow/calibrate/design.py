@@ -9,6 +9,10 @@
 * :func:`refine`: Gaussian-process surrogate with expected improvement (scikit-optimize
   ``Optimizer``; Jones et al. 1998), told every evaluation so far, asked for ``batch`` points at a
   time (constant-liar batching) until ``n_calls`` more evaluations.
+* :func:`polish`: Levenberg-Marquardt from the best point (Marquardt 1963; forward-difference
+  Jacobian of the weighted kinematic residuals, scaled by the parameters' sd): the search ends at
+  a local minimum, not wherever the surrogate's last evaluation happened to be, so that the
+  calibrated values do not hinge on the round-off of the evaluations before.
 
 Rows (:class:`Evaluation`) carry the parameters, the objective, its parts (RMS per DOF), the wall
 time and the status; :func:`doe_table` turns them into ``doe.csv``.
@@ -30,7 +34,8 @@ from .parameters import Parameter
 @dataclass
 class Evaluation:
     """One evaluated point: ``values`` {parameter name: value}, ``result`` (objective and parts)
-    or ``error`` (the failure's message), ``phase`` ("design" or "refinement"), wall time (s)."""
+    or ``error`` (the failure's message), ``phase`` ("design", "refinement" or "polish"), wall
+    time (s)."""
 
     values: dict[str, float]
     phase: str
@@ -131,6 +136,77 @@ def refine(function: Callable[[dict], dict], parameters: list[Parameter], evalua
             new.append(e)
             if progress:
                 progress(e, len(new), n_calls)
+    return new
+
+
+#: the polish's forward-difference step, in standard deviations of each parameter
+POLISH_STEP_SD = 0.25
+
+
+def polish(function: Callable[[dict], dict], parameters: list[Parameter], start: dict, iterations: int,
+           workers: int = 1, progress=None, pool: Executor | None = None) -> list[Evaluation]:
+    """Levenberg-Marquardt on the residuals from ``start`` (parameter values): ``function(values)``
+    returns the objective and ``residuals``, the weighted residual vector whose squared norm the
+    objective approximates (sum_d w_d RMS_d against sqrt(sum_d w_d^2 RMS_d^2)). Each iteration: the
+    Jacobian by forward differences of ``POLISH_STEP_SD`` sd per parameter (backwards at an upper
+    bound; a failed column holds its parameter), then the steps at damping lambda and 10 lambda
+    (Marquardt's diagonal scaling, in units of sd, clipped to the bounds); the better one is taken
+    when it lowers the objective itself (lambda / 10), else lambda x 100 and the next iteration
+    reuses the Jacobian. At most ``iterations`` steps; stops early when a step would move no
+    parameter by 0.01 sd. The same points whatever ``workers``. Returns every evaluation (phase
+    "polish")."""
+    names = [p.name for p in parameters]
+    lower = np.array([p.lower for p in parameters])
+    upper = np.array([p.upper for p in parameters])
+    sd = np.array([p.sd for p in parameters])
+    new: list[Evaluation] = []
+    most = 1 + iterations * (len(names) + 2)
+
+    residuals: dict[int, np.ndarray] = {}           # kept out of the rows (doe.csv, logs): id -> vector
+
+    def run(points):
+        done = evaluate_points(function, parameters, np.atleast_2d(points), "polish", workers, pool=pool)
+        for e in done:
+            vector = e.result.pop("residuals", None)
+            if vector is not None:
+                residuals[id(e)] = np.asarray(vector, float)
+            new.append(e)
+            if progress:
+                progress(e, len(new), most)
+        return done
+
+    current = run(np.array([[start[n] for n in names]]))[0]
+    if not current.ok:
+        return new
+    damping, jacobian = 1e-3, None
+    for _ in range(iterations):
+        x = np.array([current.values[n] for n in names])
+        r = residuals[id(current)]
+        if jacobian is None:
+            h = np.where(x + POLISH_STEP_SD * sd > upper, -1.0, 1.0) * POLISH_STEP_SD * sd
+            columns = run(x + np.diag(h))
+            jacobian = np.zeros((len(r), len(names)))
+            for j, e in enumerate(columns):
+                if e.ok:
+                    jacobian[:, j] = (residuals[id(e)] - r) / h[j]
+        Js = jacobian * sd                                   # per sd of each parameter
+        A, g = Js.T @ Js, Js.T @ r
+        D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-30)))
+        steps = []
+        for lam in (damping, 10 * damping):
+            dz = -np.linalg.solve(A + lam * D, g)
+            steps.append(np.clip(x + dz * sd, lower, upper))
+        if max(np.max(np.abs(s - x) / sd) for s in steps) < 0.01:
+            break
+        trials = run(np.array(steps))
+        better = [(float(e.result["objective"]), k, e) for k, e in enumerate(trials)
+                  if e.ok and float(e.result["objective"]) < float(current.result["objective"])]
+        if better:
+            _, k, current = min(better, key=lambda t: t[0])
+            damping = max((damping, 10 * damping)[k] / 10, 1e-9)
+            jacobian = None
+        else:
+            damping *= 100
     return new
 
 

@@ -118,14 +118,16 @@ def model_kinematics(knee, result: SimulationResult) -> dict[str, np.ndarray]:
 
 
 def kinematic_error(knee, result: SimulationResult, measured: MeasuredKinematics, frames=None,
-                    dofs=("ap", "ie"), weights: dict | None = None) -> dict:
+                    dofs=("ap", "ie"), weights: dict | None = None, residuals: bool = False) -> dict:
     """RMS (mm, deg) per DOF of model minus measured over the frames, and the objective
     sum_d w_d RMS_d (weights per DOF, default 1 per mm and per deg). Offsets are not removed:
-    the model and the measurement share the bone frames."""
+    the model and the measurement share the bone frames. With ``residuals``, also the vector
+    [w_d (model - measured)_d / sqrt(n_frames)] over the DOFs (its squared norm is
+    sum_d w_d^2 RMS_d^2: the least-squares form of the objective)."""
     frames = np.arange(measured.n_frames) if frames is None else np.asarray(frames, int)
     model = model_kinematics(knee, result)
     weights = {d: 1.0 for d in dofs} if weights is None else dict(weights)
-    rms = {}
+    rms, parts = {}, []
     for d in dofs:
         if d not in DOFS:
             raise InputError(None, f"calibration.dofs: {d}", f"one of {', '.join(DOFS)}")
@@ -135,5 +137,9 @@ def kinematic_error(knee, result: SimulationResult, measured: MeasuredKinematics
                              "not in the trial")
         diff = (model[column] - measured.tibiofemoral[column][frames]) * scale
         rms[f"{d}_rms_{unit}"] = float(np.sqrt(np.mean(diff ** 2)))
+        parts.append(weights.get(d, 1.0) * diff / np.sqrt(len(diff)))
     objective = float(sum(weights.get(d, 1.0) * rms[f"{d}_rms_{DOFS[d][1]}"] for d in dofs))
-    return {"objective": objective, **rms}
+    out = {"objective": objective, **rms}
+    if residuals:
+        out["residuals"] = np.concatenate(parts)
+    return out
