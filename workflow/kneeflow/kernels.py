@@ -172,6 +172,14 @@ def _solve4(M, b, x):
 
 
 @njit(**_JIT)
+def _advance(R, d1, step, factor):
+    """R += factor step[:3] in place; returns d1 + factor step[3]."""
+    for i in range(3):
+        R[i] = R[i] + step[i] * factor
+    return d1 + step[3] * factor
+
+
+@njit(**_JIT)
 def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: np.ndarray, V4: np.ndarray,
                              p1m: np.ndarray) -> np.ndarray:
     """OpenSim's ``WrapEllipsoid::calcTangentPoint`` damped Gauss-Newton for each row: start
@@ -192,7 +200,6 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
     sol = np.empty(4)
     vt = np.empty(4)
     Rn = np.empty(3)
-    Rt = np.empty(3)
     for k in range(m):
         r = out[k]
         p, a2, vs, v4 = P[k], A2[k], VS[k], V4[k]
@@ -238,15 +245,8 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
                 _solve4(M, rhs, sol)
                 for i in range(4):
                     vt[i] = dd * sol[i] / 16.0
-                for i in range(3):
-                    Rt[i] = Rn[i] + vt[i]
-                d1t = d1n + vt[3]
-                st = _tangent_residuals(Rt, d1t, p, a2, vs, v4, Et)
-                for i in range(3):
-                    Rn[i] = Rt[i]
-                d1n = d1t
-                ssqo = ssq
-                ssq = st
+                d1n = _advance(Rn, d1n, vt, 1.0)
+                ssqo, ssq = ssq, _tangent_residuals(Rn, d1n, p, a2, vs, v4, Et)
                 alpha = alpha * 4.0
                 nit2 += 1
             alpha = alpha / 8.0
@@ -254,15 +254,8 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
             nit2 = 0
             while ssq <= ssqo and nit2 < 1000:
                 fakt = fakt * 2.0
-                for i in range(3):
-                    Rt[i] = Rn[i] + vt[i] * fakt
-                d1t = d1n + vt[3] * fakt
-                st = _tangent_residuals(Rt, d1t, p, a2, vs, v4, Et)
-                for i in range(3):
-                    Rn[i] = Rt[i]
-                d1n = d1t
-                ssqo = ssq
-                ssq = st
+                d1n = _advance(Rn, d1n, vt, fakt)
+                ssqo, ssq = ssq, _tangent_residuals(Rn, d1n, p, a2, vs, v4, Et)
                 nit2 += 1
             for i in range(3):
                 r[i] = Rn[i] - vt[i] * fakt
