@@ -27,6 +27,8 @@ is OpenSim's generalized force, is within tolerance.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..ms.kinematics import body_transforms, coordinate_values, joint_transform, rigid_inverse
@@ -130,12 +132,19 @@ class FrozenPaths:
         local = np.zeros((n, k, 3))
         body_index = np.zeros((n, k), dtype=int)
         valid = np.zeros((n, k - 1), dtype=bool)
-        for i, path in enumerate(items):
-            for j, (b, x) in enumerate(path):
-                local[i, j], body_index[i, j] = x, index[b]
-            local[i, len(path):] = local[i, len(path) - 1]
-            body_index[i, len(path):] = body_index[i, len(path) - 1]
-            valid[i, :len(path) - 1] = ~np.asarray(surface[i], dtype=bool)
+        if n:
+            # every point in one assignment, then the padding repeats each path's last point
+            count = np.array([len(p) for p in items])
+            row = np.repeat(np.arange(n), count)
+            column = np.arange(row.size) - np.repeat(np.cumsum(count) - count, count)
+            local[row, column] = np.array([x for path in items for _, x in path], dtype=float).reshape(-1, 3)
+            body_index[row, column] = [index[b] for path in items for b, _ in path]
+            last = np.minimum(np.arange(k)[None, :], (count - 1)[:, None])
+            local = local[np.arange(n)[:, None], last]
+            body_index = body_index[np.arange(n)[:, None], last]
+            segment = np.repeat(np.arange(n), count - 1)
+            valid[segment, np.arange(segment.size) - np.repeat(np.cumsum(count - 1) - (count - 1), count - 1)] = \
+                ~np.array([f for flags in surface for f in flags], dtype=bool)
         out = cls(bodies, local, body_index, valid, np.asarray(constant_m, float))
         out.items, out.surface = items, surface
         return out
@@ -204,15 +213,17 @@ class SingleWrapPaths:
             change = (np.linalg.norm(la - sol.r1, axis=1) + sol.length + np.linalg.norm(sol.r2 - lb, axis=1)
                       - np.linalg.norm(lb - la, axis=1))
             # per path: the first mandatory wrap, else the least length increase among wrapped
-            for e, (i, s) in enumerate(zip(g["path"], g["segment"])):
-                code = sol.code[e]
+            # (plain Python scalars: the same comparisons, without numpy's per-element cost)
+            codes, changes = sol.code.tolist(), change.tolist()
+            for e, (i, s) in enumerate(zip(g["path"].tolist(), g["segment"].tolist())):
+                code = codes[e]
                 current = chosen[i]
                 if current is not None and current[0] == "mandatory":
                     continue
                 if code == MANDATORY_WRAP:
                     chosen[i] = ("mandatory", e, s, wtype)
                     best_change[i] = change[e]
-                elif code == WRAPPED and not np.isnan(change[e]) and (current is None or change[e] < best_change[i]):
+                elif code == WRAPPED and not math.isnan(changes[e]) and (current is None or changes[e] < best_change[i]):
                     chosen[i] = ("wrapped", e, s, wtype)
                     best_change[i] = change[e]
             full["solution"] = sol
