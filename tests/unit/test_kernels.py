@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kneeflow.kernels import _solve4, newton_eberly, trilinear_lookup
+from kneeflow.kernels import _eberly_factors, _solve4, trilinear_lookup
 from kneeflow.ms.wrapping import ellipsoid_closest_point
 
 
@@ -55,7 +55,8 @@ def test_newton_eberly_closest_point_on_a_sphere_is_radial():
     # (to ~1e-6 inside: the stop on the absolute f is that loose there)
     np.testing.assert_allclose(closest, r * points / np.linalg.norm(points, axis=1, keepdims=True), atol=1e-5)
     # the kernel itself: t + r^2 = r |p| at the root (for a sphere), converged
-    sq = np.full((3, 3), r * r)
-    factors, conv = newton_eberly(sq, sq * points ** 2, r * np.linalg.norm(points, axis=1))
+    w = r * r * points ** 2
+    rows = [_eberly_factors(r * r, r * r, r * r, *w[k], True, r * np.linalg.norm(points[k])) for k in range(3)]
+    factors, conv = np.array([row[:3] for row in rows]), np.array([row[3] for row in rows])
     assert conv.all()
     np.testing.assert_allclose(factors[:, 0], r * np.linalg.norm(points, axis=1), rtol=1e-6)

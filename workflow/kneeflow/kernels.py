@@ -109,24 +109,6 @@ def _eberly_factors(a2, b2, c2, wa, wb, wc, three, t):
 
 
 @njit(**_JIT)
-def newton_eberly(sq: np.ndarray, weighted: np.ndarray, t: np.ndarray):
-    """:func:`_eberly_factors` for each row: ``sq`` (n, 2 or 3) the a_i^2, ``weighted`` the
-    a_i^2 u_i^2, ``t`` (n,) the starts. Returns the factors (n, axes) and whether each row converged."""
-    n, nax = sq.shape
-    out = np.empty((n, nax))
-    conv = np.zeros(n, dtype=np.bool_)
-    three = nax == 3
-    for r in range(n):
-        c2 = sq[r, 2] if three else 0.0
-        wc = weighted[r, 2] if three else 0.0
-        P, Q, R, conv[r] = _eberly_factors(sq[r, 0], sq[r, 1], c2, weighted[r, 0], weighted[r, 1], wc, three, t[r])
-        out[r, 0], out[r, 1] = P, Q
-        if three:
-            out[r, 2] = R
-    return out, conv
-
-
-@njit(**_JIT)
 def _tangent_residuals(R, d1, P, A2, VS, V4, E):
     """calcTangentPoint's four residuals into ``E`` (4,), returns their sum of squares."""
     nr0, nr1, nr2 = 2.0 * R[0] / A2[0], 2.0 * R[1] / A2[1], 2.0 * R[2] / A2[2]
@@ -181,12 +163,12 @@ def _advance(R, d1, step, factor):
 
 @njit(**_JIT)
 def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: np.ndarray, V4: np.ndarray,
-                             p1m: np.ndarray) -> np.ndarray:
+                             p1m: np.ndarray, tiny: float) -> np.ndarray:
     """OpenSim's ``WrapEllipsoid::calcTangentPoint`` damped Gauss-Newton for each row: start
     points ``R`` (m, 3), end points ``P``, squared radii ``A2``, wrapping planes VS . x + V4 = 0,
     unit directions ``p1m`` of the end points; all normalised coordinates. Four residuals (in the
     plane, on the surface, the two tangency conditions); damping alpha from 0.01, x4 while the
-    residual grows, /8 after, then step doubling while it falls; to ssq <= 1e-8 or 50 outer
+    residual grows, /8 after, then step doubling while it falls; to ssq <= ``tiny`` or 50 outer
     iterations. Returns the tangent points (m, 3)."""
     m = R.shape[0]
     out = R.copy()
@@ -208,7 +190,7 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
         ssqo = ssq
         alpha = 0.01
         nit = 0
-        while ssq > 1e-8 and nit < 50:
+        while ssq > tiny and nit < 50:
             nit += 1
             for i in range(3):
                 D[i, 0] = vs[i]
@@ -327,9 +309,8 @@ def bezier_locate(cx: np.ndarray, dcx: np.ndarray, ends: np.ndarray, x: np.ndarr
 
 
 # ---------------------------------------------------------------------------------------------
-# closest point on an ellipsoid for one point (the scalar form of
-# kneeflow.ms.wrapping.ellipsoid_closest_point with the automatic 2-D reduction; ``roundoff``
-# is that module's ROUNDOFF_ERROR)
+# closest points on an ellipsoid (WrapEllipsoid::findClosestPoint; ``roundoff`` is
+# kneeflow.ms.wrapping.ROUNDOFF_ERROR)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -362,18 +343,19 @@ def _closest_point_to_ellipse(a, b, u, v, roundoff):
 
 
 @njit(**_JIT)
-def _ellipsoid_closest_point(a, p, out, roundoff):
+def _ellipsoid_closest_point(a, dims, p, spec, out, roundoff):
     """Closest point ``out`` (3,) on (x/a0)^2 + (y/a1)^2 + (z/a2)^2 = 1 to ``p``: OpenSim's 2-D
-    reduction where a coordinate is within 2e-13 of zero (the cross-section with the smallest
-    radii sum), else Eberly's 3-D Newton iteration. Returns False (``out`` untouched) where that
-    does not converge in 64 steps."""
-    spec = -1
-    best = np.inf
-    for i in range(3):
-        if abs(p[i]) <= roundoff:
-            s = a[(i + 1) % 3] + a[(i + 2) % 3]
-            if best > s:
-                spec, best = i, s
+    reduction to the cross-section normal to axis ``spec`` (0-2) when given, else (``spec`` -1)
+    where a coordinate is within ``roundoff`` of zero (the cross-section with the smallest sum of
+    ``dims`` over its two axes), else Eberly's 3-D Newton iteration. Returns False (``out``
+    untouched) where that does not converge in 64 steps."""
+    if spec < 0:
+        best = np.inf
+        for i in range(3):
+            if abs(p[i]) <= roundoff:
+                s = dims[(i + 1) % 3] + dims[(i + 2) % 3]
+                if best > s:
+                    spec, best = i, s
     if spec >= 0:
         ia, ib = (spec + 1) % 3, (spec + 2) % 3
         xa, xb = _closest_point_to_ellipse(a[ia], a[ib], p[ia], p[ib], roundoff)
@@ -389,6 +371,15 @@ def _ellipsoid_closest_point(a, p, out, roundoff):
     if converged:
         out[0], out[1], out[2] = a2 * u / P, b2 * v / Q, c2 * w / R
     return converged
+
+
+@njit(**_JIT)
+def ellipsoid_closest_points(radii: np.ndarray, dims: np.ndarray, points: np.ndarray, spec: np.ndarray,
+                             out: np.ndarray, roundoff: float) -> None:
+    """:func:`_ellipsoid_closest_point` for each row (radii, dims, points, ``out`` (n, 3); ``spec``
+    (n,) the forced cross-section or -1); rows that do not converge keep ``out``'s value."""
+    for r in range(points.shape[0]):
+        _ellipsoid_closest_point(radii[r], dims[r], points[r], spec[r], out[r], roundoff)
 
 
 @njit(**_JIT)
@@ -410,7 +401,7 @@ def ellipsoid_fan_direction(r1: np.ndarray, r1r2: np.ndarray, radii: np.ndarray,
             t = j / samples
             for i in range(3):
                 sv[i] = r1[k, i] + t * r1r2[k, i]
-            _ellipsoid_closest_point(radii[k], sv, c, roundoff)
+            _ellipsoid_closest_point(radii[k], radii[k], sv, -1, c, roundoff)
             d0, d1, d2 = c[0] - sv[0], c[1] - sv[1], c[2] - sv[2]
             size = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             if size > 0.0:
@@ -428,8 +419,7 @@ def warm_up() -> None:
     first evaluation of a timed run does not pay for it."""
     one = np.ones((1, 3))
     trilinear_lookup(np.zeros(8), np.array([2, 2, 2], dtype=np.int64), np.zeros(3), 1.0, np.zeros((1, 3)), True)
-    newton_eberly(one, one, np.ones(1))
-    newton_eberly(np.ones((1, 2)), np.ones((1, 2)), np.ones(1))
-    ellipsoid_tangent_points(one * 2.0, one, one, one, np.ones(1), one / np.sqrt(3.0))
+    ellipsoid_closest_points(one, one, one * 2.0, np.array([-1], dtype=np.int64), np.zeros((1, 3)), 2e-13)
+    ellipsoid_tangent_points(one * 2.0, one, one, one, np.ones(1), one / np.sqrt(3.0), 1e-8)
     ellipsoid_fan_direction(one * 2.0, -one, one, one, 4, 2e-13)
     bezier_locate(np.ones((1, 6)), np.ones((1, 5)), np.ones(1), np.ones(1))

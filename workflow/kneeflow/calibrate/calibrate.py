@@ -54,20 +54,14 @@ class CalibrationSettings:
 
 
 def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
-             settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None) -> dict:
-    """Objective and RMS per DOF of the trial simulated with ``values`` (module level: picklable)."""
-    knee = apply_parameters(cached_knee(spec), values)
-    result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
-    return kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None)
-
-
-def evaluate_residuals(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
-                       settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None) -> dict:
-    """:func:`evaluate` with the weighted residual vector (``residuals``) the polish works on."""
+             settings: CalibrationSettings, equilibrium: EquilibriumSettings | None = None,
+             residuals: bool = False) -> dict:
+    """Objective and RMS per DOF of the trial simulated with ``values`` (module level: picklable);
+    with ``residuals`` also the weighted residual vector the polish works on."""
     knee = apply_parameters(cached_knee(spec), values)
     result = simulate_trial(knee, measured, loads, equilibrium, frames=settings.frames)
     return kinematic_error(knee, result, measured, settings.frames, settings.dofs, settings.weights or None,
-                           residuals=True)
+                           residuals=residuals)
 
 
 @dataclass
@@ -156,9 +150,7 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
                                   settings.seed, settings.workers, progress, pool)
             check_failures(evaluations, settings.max_failed_fraction)
         if settings.polish_iterations:
-            residual_function = functools.partial(evaluate_residuals, spec=spec, measured=measured, loads=loads,
-                                                  settings=settings, equilibrium=equilibrium)
-            evaluations += polish(residual_function, parameters, best(evaluations).values,
+            evaluations += polish(functools.partial(function, residuals=True), parameters, best(evaluations).values,
                                   settings.polish_iterations, settings.workers, progress, pool)
             check_failures(evaluations, settings.max_failed_fraction)
         found = best(evaluations)

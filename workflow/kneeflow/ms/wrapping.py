@@ -68,7 +68,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..kernels import ellipsoid_fan_direction, ellipsoid_tangent_points, newton_eberly
+from ..kernels import ellipsoid_closest_points, ellipsoid_fan_direction, ellipsoid_tangent_points
 
 __all__ = [
     "NO_WRAP", "INSIDE_RADIUS", "WRAPPED", "MANDATORY_WRAP", "WRAP_ERROR", "METHODS",
@@ -254,117 +254,26 @@ def _as_int(x, n):
 # ---------------------------------------------------------------------------------------------
 
 
-def _closest_point_to_ellipse(a, b, u, v):
-    """WrapEllipsoid::closestPointToEllipse, vectorised: closest point (x, y) of (x/a)^2+(y/b)^2=1."""
-    a2, b2 = a * a, b * b
-    a2u2, b2v2 = a2 * u * u, b2 * v * v
-    near_x = np.abs(u) <= ROUNDOFF_ERROR
-    near_y = np.abs(v) <= ROUNDOFF_ERROR
-    x = np.empty_like(u)
-    y = np.empty_like(u)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        both = near_x & near_y
-        sel = both & (a < b)
-        x[sel] = np.where(u[sel] < 0.0, -a[sel], a[sel])
-        y[sel] = v[sel]
-        sel = both & ~(a < b)
-        x[sel] = u[sel]
-        y[sel] = np.where(v[sel] < 0.0, -b[sel], b[sel])
-        ox = near_x & ~near_y
-        c1 = ox & ((a >= b) | (np.abs(v) >= b - a2 / b))
-        x[c1] = u[c1]
-        y[c1] = np.where(v[c1] >= 0.0, b[c1], -b[c1])
-        c2 = ox & ~c1
-        y[c2] = b2[c2] * v[c2] / (b2[c2] - a2[c2])
-        ydb = y[c2] / b[c2]
-        x[c2] = a[c2] * np.sqrt(np.abs(1.0 - ydb * ydb))
-        oy = near_y & ~near_x
-        c1 = oy & ((b >= a) | (np.abs(u) >= a - b2 / a))
-        x[c1] = np.where(u[c1] >= 0.0, a[c1], -a[c1])
-        y[c1] = v[c1]
-        c2 = oy & ~c1
-        x[c2] = a2[c2] * u[c2] / (a2[c2] - b2[c2])
-        xda = x[c2] / a[c2]
-        y[c2] = b[c2] * np.sqrt(np.abs(1.0 - xda * xda))
-        gen = ~(near_x | near_y)
-        if gen.any():
-            ag, bg, ug, vg = a[gen], b[gen], u[gen], v[gen]
-            a2g, b2g, a2u2g, b2v2g = a2[gen], b2[gen], a2u2[gen], b2v2[gen]
-            inside = (ug / ag) ** 2 + (vg / bg) ** 2 < 1.0
-            t = np.where(inside, 0.0, np.maximum(ag, bg) * np.sqrt(ug * ug + vg * vg))
-            P, Q, _ = _newton_eberly((a2g, b2g), (a2u2g, b2v2g), t)
-            x[gen] = a2g * ug / P
-            y[gen] = b2g * vg / Q
-    return x, y
-
-
-def _newton_eberly(sq, weighted, t):
-    """Eberly's Newton iteration on f(t) = prod (t + a_i^2)^2 - sum a_i^2 u_i^2 prod_{j != i}
-    (t + a_j^2)^2 (2 or 3 axes), as WrapEllipsoid runs it: from ``t``, at most 64 steps, stop
-    when |f| < 1e-9. Returns the (t + a_i^2) at the stop and whether it converged; rows that do
-    not converge return the factors of their 64th evaluation (OpenSim's 2-D routine uses them,
-    the 3-D one leaves its output unchanged). Each row runs its own loop
-    (:func:`kneeflow.kernels.newton_eberly`)."""
-    t = np.asarray(t, dtype=float)
-    n = t.size
-    columns = lambda xs: np.ascontiguousarray(np.stack([np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in xs],
-                                                       axis=1))
-    factors, conv = newton_eberly(columns(sq), columns(weighted), np.ascontiguousarray(t.reshape(n)))
-    return (*factors.T, conv)
-
-
 def ellipsoid_closest_point(radii, pts, special_axis=-1, previous=None, dims_for_special=None):
     """WrapEllipsoid::findClosestPoint, vectorised: closest points on (x/a)^2+(y/b)^2+(z/c)^2=1.
 
     ``radii`` (n, 3) or (3,); ``pts`` (n, 3). ``special_axis`` 0/1/2 forces OpenSim's reduction to
-    the 2-D cross-section normal to that axis (the point keeps that coordinate); -1 (default)
-    applies it only to coordinates within 2e-13 of zero (choosing the cross-section with the
-    smallest radii sum, by ``dims_for_special``, default ``radii``). Where the general Newton
-    iteration does not converge in 64 steps OpenSim leaves its output unchanged: those rows
-    return ``previous`` (NaN if not given).
+    the 2-D cross-section normal to that axis (the point keeps that coordinate;
+    ``closestPointToEllipse``); -1 (default) applies it only to coordinates within 2e-13 of zero
+    (choosing the cross-section with the smallest radii sum, by ``dims_for_special``, default
+    ``radii``). Otherwise Eberly's Newton iteration (Graphics Gems IV; at most 64 steps, stop at
+    |f| < 1e-9); where it does not converge OpenSim leaves its output unchanged: those rows
+    return ``previous`` (NaN if not given). Each point runs its own loop
+    (:func:`kneeflow.kernels.ellipsoid_closest_points`).
     """
-    pts = np.asarray(pts, dtype=float)
+    pts = np.ascontiguousarray(pts, dtype=float)
     n = pts.shape[0]
-    a = _as_rows(radii, n, 3)
-    dims = a if dims_for_special is None else _as_rows(dims_for_special, n, 3)
+    a = np.ascontiguousarray(_as_rows(radii, n, 3), dtype=float)
+    dims = a if dims_for_special is None else np.ascontiguousarray(_as_rows(dims_for_special, n, 3), dtype=float)
     out = np.full((n, 3), np.nan) if previous is None else np.array(previous, dtype=float, copy=True)
     if n == 0:
         return out
-    if np.isscalar(special_axis) or np.ndim(special_axis) == 0:
-        spec = np.full(n, int(special_axis))
-    else:
-        spec = np.asarray(special_axis, dtype=int).copy()
-    auto = spec < 0
-    if auto.any():
-        best = np.full(n, np.inf)
-        for i in range(3):
-            j, k = [m for m in range(3) if m != i]
-            near = auto & (np.abs(pts[:, i]) <= ROUNDOFF_ERROR)
-            s = dims[:, j] + dims[:, k]
-            take = near & (best > s)
-            spec[take] = i
-            best[take] = s[take]
-    u, v, w = pts[:, 0], pts[:, 1], pts[:, 2]
-    for i, (ia, ib) in enumerate(((1, 2), (2, 0), (0, 1))):
-        sel = spec == i
-        if sel.any():
-            xa, xb = _closest_point_to_ellipse(a[sel, ia], a[sel, ib], pts[sel, ia], pts[sel, ib])
-            out[sel, i] = pts[sel, i]
-            out[sel, ia] = xa
-            out[sel, ib] = xb
-    gen = np.nonzero(spec < 0)[0]
-    if gen.size:
-        ag, bg, cg = a[gen, 0], a[gen, 1], a[gen, 2]
-        ug, vg, wg = u[gen], v[gen], w[gen]
-        a2, b2, c2 = ag * ag, bg * bg, cg * cg
-        a2u2, b2v2, c2w2 = a2 * ug * ug, b2 * vg * vg, c2 * wg * wg
-        inside = (ug / ag) ** 2 + (vg / bg) ** 2 + (wg / cg) ** 2 < 1.0
-        t = np.where(inside, 0.0, np.maximum(np.maximum(ag, bg), cg) * np.sqrt(ug * ug + vg * vg + wg * wg))
-        P, Q, R, ok = _newton_eberly((a2, b2, c2), (a2u2, b2v2, c2w2), t)
-        rows = gen[ok]
-        out[rows, 0] = a2[ok] * ug[ok] / P[ok]
-        out[rows, 1] = b2[ok] * vg[ok] / Q[ok]
-        out[rows, 2] = c2[ok] * wg[ok] / R[ok]
+    ellipsoid_closest_points(a, dims, pts, _as_int(special_axis, n).astype(np.int64), out, ROUNDOFF_ERROR)
     return out
 
 
@@ -395,7 +304,8 @@ def _calc_tangent_points(pe, r, p, a, vs, vs4):
         p1m = P / np.sqrt(P[:, 0] * P[:, 0] + P[:, 1] * P[:, 1] + P[:, 2] * P[:, 2])[:, None]  # unit (p1 - m), m = 0
     r[work] = ellipsoid_tangent_points(np.ascontiguousarray(r[work]), P, np.ascontiguousarray(a[work] * a[work]),
                                        np.ascontiguousarray(vs[work], dtype=float),
-                                       np.ascontiguousarray(vs4[work], dtype=float), np.ascontiguousarray(p1m))
+                                       np.ascontiguousarray(vs4[work], dtype=float), np.ascontiguousarray(p1m),
+                                       ELLIPSOID_TINY)
     return r
 
 
