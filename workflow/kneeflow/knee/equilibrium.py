@@ -116,10 +116,11 @@ class EquilibriumSettings:
     slack_carry_rad: float = np.deg2rad(5.0) # ... for at most this much flexion since their own freeze
     max_path_updates: int = 12              # refreezes for distance per solve (the convergence check always refreezes)
     retry_toggled_geometric: bool = True    # a stalled solve is retried once with geometric_stiffness toggled
-    residual_fallback: bool = False         # where no damped Newton step is accepted, a step on |g| alone
+    residual_fallback: bool = True          # where no damped Newton step is accepted, a step on |g| alone
     retry_fresh: bool = False               # a failed warm-started solve is retried from paths frozen at q0
     geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
     hessian_reuse_rad: float = np.deg2rad(3.0)  # reuse the paths' d2L/dq2 over this much flexion
+    max_tension_updates: int = 20           # re-evaluations of activation-driven muscle tensions at converged poses
     _retried: bool = False                  # internal: the toggled retry is running
 
 
@@ -601,31 +602,51 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         else:
             ev.freeze(q)
     g, K, state = ev.evaluate(q)
-    # muscle tensions from the activations at the starting pose (the previous frame's solution
-    # when warm-started), held within the solve: a conservative field of fixed tensions
+    # muscle tensions from the activations, held fixed while Newton works (a conservative field of
+    # fixed tensions, the energy is its merit function), first those at the starting pose, then
+    # re-evaluated at each converged pose until the pose's own tensions leave it in equilibrium
+    # (a fixed point: the solution then does not depend on the starting guess)
     ev.fixed_muscle_forces = state.muscle_force_n.copy()
+    tension_updates = 0
     mu, nu = 1e-4, 2.0
     tolerance = settings.energy_tolerance if settings.energy_tolerance is not None else (1e-9 if ev.frozen else 1e-3)
     limit = np.where(ev.rotational, settings.max_step_rad, settings.max_step_m)
     done = 0
+
+    def tensions_consistent() -> bool:
+        """At a converged pose: are the held muscle tensions those of this pose? If not (and
+        updates are left), hold this pose's tensions and evaluate again."""
+        nonlocal g, K, state, tension_updates
+        if tension_updates >= settings.max_tension_updates:
+            return True
+        current = ev.muscle_forces(state.muscle_length_m)
+        if np.array_equal(current, ev.fixed_muscle_forces):
+            return True
+        tension_updates += 1
+        ev.fixed_muscle_forces = current
+        g, K, state = ev.evaluate(q)
+        return ev.converged(g)
 
     def refreeze():
         nonlocal g, K, state
         inherited, before, offset = ev.inherited, g.copy(), ev.defect
         ev.freeze(q)
         ev.defect = None                 # the paths are exact at q now
+        if settings.max_tension_updates:
+            ev.fixed_muscle_forces = None    # and the tensions those of q (held from here on)
         g, K, state = ev.evaluate(q)
+        ev.fixed_muscle_forces = state.muscle_force_n.copy()
         if inherited and ev.observed_defect is None:
             ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
     residual_mode = False               # after a residual fallback step: steps judged by |g| only
 
     for iteration in range(1, settings.max_iterations + 1):
         done = iteration
-        if ev.fresh(q) and ev.converged(g):
+        if ev.fresh(q) and ev.converged(g) and tensions_consistent():
             break
         if not ev.fresh(q) and ev.converged(g, settings.frozen_tolerance_factor):
             refreeze()               # the frozen problem is solved: check the true residual
-            if ev.converged(g):
+            if ev.converged(g) and tensions_consistent():
                 break
         Kq = K()                       # the tangent at q
         diag = np.abs(np.diag(Kq))
@@ -662,7 +683,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                 roundoff = tolerance * max(abs(state.elastic_energy_j), 1.0)
                 rise = max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
                 lower = ev.scaled_norm(g_new) < ev.scaled_norm(g)
-                if (lower and decrease <= rise) or (decrease < -roundoff and not ev.near(g)):
+                if (lower and (decrease <= rise or ev.near(g))) or (decrease < -roundoff and not ev.near(g)):
                     accepted = True
                     break
             if accepted:
