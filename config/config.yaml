@@ -45,7 +45,8 @@ ms:                             # musculoskeletal stage (kneeflow ms)
 calibration:                    # knee-extension calibration (subjects with a calibration_trial)
   design_points: 64             # maximin Latin hypercube size
   refinement_calls: 30          # Gaussian-process / expected-improvement evaluations after it
-  polish_iterations: 0          # Levenberg-Marquardt steps from the best point (0: none; see config/README.md)
+  polish_iterations: 4          # Levenberg-Marquardt steps after the refinement (0: none; see config/README.md)
+  polish_starts: 2              # ... from each of this many distinct good points (>= 3 sd apart)
   points_per_job: 8             # design points per workflow job (independent jobs: cores / cluster)
   batch: 2                      # refinement points asked at a time (= cores)
   seed: 0

@@ -48,7 +48,8 @@ rule calibration_design:
         # what the design depends on (a change of the refinement's or the identifiability's
         # settings reruns calibrate only)
         section=lambda wc: {k: v for k, v in config.get("calibration", {}).items()
-                            if k not in ("refinement_calls", "polish_iterations", "batch", "identifiable_within_sd")},
+                            if k not in ("refinement_calls", "polish_iterations", "polish_starts", "batch",
+                                          "identifiable_within_sd")},
         chunks=lambda wc: design_chunk_count(),
     log:
         "logs/{subject}/calibration_design_{chunk}.log",

@@ -90,7 +90,8 @@ properties:
             sd: {type: number, exclusiveMinimum: 0}
       design_points: {type: integer, minimum: 2, maximum: 10000, default: 64}
       refinement_calls: {type: integer, minimum: 0, maximum: 10000, default: 30}
-      polish_iterations: {type: integer, minimum: 0, maximum: 100, default: 0}
+      polish_iterations: {type: integer, minimum: 0, maximum: 100, default: 4}
+      polish_starts: {type: integer, minimum: 1, maximum: 64, default: 2}
       points_per_job: {type: integer, minimum: 1, maximum: 10000, default: 8, description: "design points per workflow job (rule calibration_design)"}
       batch: {type: integer, minimum: 1, maximum: 64, default: 2}
       seed: {type: integer, minimum: 0, default: 0}

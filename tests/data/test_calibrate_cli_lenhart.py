@@ -12,7 +12,7 @@ pytestmark = pytest.mark.realdata
 CONFIG = {"calibration": {
     "derived_meshes": None,                        # the lenhart_derived fixture
     "parameters": [{"bundle": "ACLam", "property": "reference_strain", "relative": [-0.04, 0.04], "sd": 0.02}],
-    "design_points": 3, "refinement_calls": 1, "polish_iterations": 1, "batch": 1, "workers": 1, "frame_stride": 20,
+    "design_points": 3, "refinement_calls": 1, "polish_iterations": 1, "polish_starts": 1, "batch": 1, "workers": 1, "frame_stride": 20,
     "dofs": ["ap", "ie"]}}
 
 

@@ -139,7 +139,8 @@ def test_demo_calibration_recovers_the_hidden_truth(workdir):
 
     phases = list(pd.read_csv(workdir / "results" / "demo" / "calibration" / "doe.csv")["phase"])
     assert phases.count("design") == 64 and phases.count("refinement") == 30
-    assert len(phases) == 94                   # no polish by default
+    # the default polish: 2 starts x (1 + 4 iterations x (5 parameters + 2)) evaluations at most
+    assert 0 < phases.count("polish") <= 2 * (1 + 4 * 7) and len(phases) == 94 + phases.count("polish")
     assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8
 
 

@@ -7,7 +7,8 @@ measured trial, its loads and the parameter space, and returns a :class:`Calibra
 1. a maximin Latin hypercube of ``design_points`` points, each a simulation of the trial
    (:func:`~kneeflow.calibrate.trial.simulate_trial`) scored by the weighted RMS of the chosen DOFs;
 2. ``refinement_calls`` Gaussian-process / expected-improvement evaluations seeded with the design,
-   then ``polish_iterations`` Levenberg-Marquardt steps from the best point (a local minimum);
+   then ``polish_iterations`` Levenberg-Marquardt steps from each of the ``polish_starts`` best
+   distinct points (:func:`~kneeflow.calibrate.design.polish`; the lowest local minimum reached);
 3. sensitivity: the best point re-run at +-1 sd of each parameter (clipped to its bounds), the
    change of each DOF's RMS and of the peak contact and bundle forces;
 4. the calibration space: the best point with the ACL bundles and with the PCL bundles removed
@@ -27,7 +28,7 @@ import pandas as pd
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
 from .identifiability import parameter_identifiability, sensitivity_jacobian
-from .design import (DesignFailed, Evaluation, best, check_failures, evaluate_points, latin_hypercube, polish,
+from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube, polish,
                      refine, timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
@@ -40,7 +41,8 @@ log = logging.getLogger("kneeflow.calibrate")
 class CalibrationSettings:
     design_points: int = 64
     refinement_calls: int = 30
-    polish_iterations: int = 0                       # Levenberg-Marquardt steps after the refinement (0: none)
+    polish_iterations: int = 4                       # Levenberg-Marquardt steps after the refinement (0: none)
+    polish_starts: int = 2                           # ... from this many distinct good points
     batch: int = 2
     seed: int = 0
     workers: int = 1
@@ -150,7 +152,8 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
                                   settings.seed, settings.workers, progress, pool)
             check_failures(evaluations, settings.max_failed_fraction)
         if settings.polish_iterations:
-            evaluations += polish(functools.partial(function, residuals=True), parameters, best(evaluations).values,
+            starts = distinct_best(evaluations, parameters, settings.polish_starts)
+            evaluations += polish(functools.partial(function, residuals=True), parameters, starts,
                                   settings.polish_iterations, settings.workers, progress, pool)
             check_failures(evaluations, settings.max_failed_fraction)
         found = best(evaluations)

@@ -9,10 +9,10 @@
 * :func:`refine`: Gaussian-process surrogate with expected improvement (scikit-optimize
   ``Optimizer``; Jones et al. 1998), told every evaluation so far, asked for ``batch`` points at a
   time (constant-liar batching) until ``n_calls`` more evaluations.
-* :func:`polish`: Levenberg-Marquardt from the best point (Marquardt 1963; forward-difference
-  Jacobian of the weighted kinematic residuals, scaled by the parameters' sd): the search ends at
-  a local minimum, not wherever the surrogate's last evaluation happened to be, so that the
-  calibrated values do not hinge on the round-off of the evaluations before.
+* :func:`polish`: Levenberg-Marquardt (Marquardt 1963; forward-difference Jacobian of the
+  weighted kinematic residuals, scaled by the parameters' sd, a trust region of 1 sd per step)
+  from several distinct good points (:func:`distinct_best`): the search ends at a local minimum,
+  the lowest of those reached, not wherever the surrogate's last evaluation happened to be.
 
 Rows (:class:`Evaluation`) carry the parameters, the objective, its parts (RMS per DOF), the wall
 time and the status; :func:`doe_table` turns them into ``doe.csv``.
@@ -141,31 +141,71 @@ def refine(function: Callable[[dict], dict], parameters: list[Parameter], evalua
 
 #: the polish's forward-difference step, in standard deviations of each parameter
 POLISH_STEP_SD = 0.25
+#: the polish's starts lie at least this far apart (Euclidean, in sd of each parameter)
+POLISH_SEPARATION_SD = 3.0
+#: the polish moves no parameter by more than this per step (sd): the objective curves at that scale
+POLISH_MAX_STEP_SD = 1.0
 
 
-def polish(function: Callable[[dict], dict], parameters: list[Parameter], start: dict, iterations: int,
+@dataclass
+class _Descent:
+    """One Levenberg-Marquardt descent of :func:`polish`: its current point, damping and Jacobian."""
+
+    current: Evaluation
+    damping: float = 1e-3
+    jacobian: np.ndarray | None = None
+    done: bool = False
+
+
+def distinct_best(evaluations: list[Evaluation], parameters: list[Parameter], count: int,
+                  separation_sd: float = POLISH_SEPARATION_SD) -> list[dict]:
+    """The values of up to ``count`` successful evaluations, best objective first, each at least
+    ``separation_sd`` (Euclidean, in units of each parameter's sd) from those taken before: the
+    starts of a multi-start polish, one per region of the design's good points."""
+    names = [p.name for p in parameters]
+    sd = np.array([p.sd for p in parameters])
+    chosen: list[np.ndarray] = []
+    starts: list[dict] = []
+    for e in sorted((e for e in evaluations if e.ok), key=lambda e: float(e.result["objective"])):
+        z = np.array([e.values[n] for n in names]) / sd
+        if all(np.linalg.norm(z - c) >= separation_sd for c in chosen):
+            chosen.append(z)
+            starts.append(dict(e.values))
+            if len(starts) == count:
+                break
+    return starts
+
+
+def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts: dict | list[dict], iterations: int,
            workers: int = 1, progress=None, pool: Executor | None = None) -> list[Evaluation]:
-    """Levenberg-Marquardt on the residuals from ``start`` (parameter values): ``function(values)``
-    returns the objective and ``residuals``, the weighted residual vector whose squared norm the
-    objective approximates (sum_d w_d RMS_d against sqrt(sum_d w_d^2 RMS_d^2)). Each iteration: the
-    Jacobian by forward differences of ``POLISH_STEP_SD`` sd per parameter (backwards at an upper
-    bound; a failed column holds its parameter), then the steps at damping lambda and 10 lambda
+    """Levenberg-Marquardt on the residuals from each of ``starts`` (parameter values; one dict or
+    a list): ``function(values)`` returns the objective and ``residuals``, the weighted residual
+    vector whose squared norm the objective approximates (sum_d w_d RMS_d against
+    sqrt(sum_d w_d^2 RMS_d^2)). One descent from each start (a multi-start: a single descent from
+    the search's best point can end in a secondary minimum; on the demo, the best design points lie
+    in a basin at the bounds, objective 0.56, while a descent from the 4th distinct start reaches
+    0.49 near the truth). Each iteration: the Jacobian by
+    forward differences of ``POLISH_STEP_SD`` sd per parameter (backwards at an upper bound; a
+    failed column holds its parameter), then the steps at damping lambda and 10 lambda
     (Marquardt's diagonal scaling, in units of sd, clipped to the bounds); the better one is taken
     when it lowers the objective itself (lambda / 10), else lambda x 100 and the next iteration
-    reuses the Jacobian. At most ``iterations`` steps; stops early when a step would move no
-    parameter by 0.01 sd. The same points whatever ``workers``. Returns every evaluation (phase
-    "polish")."""
+    reuses the Jacobian. At most ``iterations`` steps; a descent stops early when a step would move
+    no parameter by 0.01 sd. The points of all descents of an iteration are evaluated together (in
+    parallel) and are the same whatever ``workers``. Returns every evaluation (phase "polish")."""
     names = [p.name for p in parameters]
     lower = np.array([p.lower for p in parameters])
     upper = np.array([p.upper for p in parameters])
     sd = np.array([p.sd for p in parameters])
+    starts = [starts] if isinstance(starts, dict) else list(starts)
     new: list[Evaluation] = []
-    most = 1 + iterations * (len(names) + 2)
-
+    most = len(starts) * (1 + iterations * (len(names) + 2))
     residuals: dict[int, np.ndarray] = {}           # kept out of the rows (doe.csv, logs): id -> vector
 
     def run(points):
-        done = evaluate_points(function, parameters, np.atleast_2d(points), "polish", workers, pool=pool)
+        if not len(points):
+            return []
+        done = evaluate_points(function, parameters, np.atleast_2d(np.asarray(points, float)), "polish", workers,
+                               pool=pool)
         for e in done:
             vector = e.result.pop("residuals", None)
             if vector is not None:
@@ -175,38 +215,54 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], start:
                 progress(e, len(new), most)
         return done
 
-    current = run(np.array([[start[n] for n in names]]))[0]
-    if not current.ok:
-        return new
-    damping, jacobian = 1e-3, None
-    for _ in range(iterations):
-        x = np.array([current.values[n] for n in names])
-        r = residuals[id(current)]
-        if jacobian is None:
-            h = np.where(x + POLISH_STEP_SD * sd > upper, -1.0, 1.0) * POLISH_STEP_SD * sd
-            columns = run(x + np.diag(h))
-            jacobian = np.zeros((len(r), len(names)))
-            for j, e in enumerate(columns):
-                if e.ok:
-                    jacobian[:, j] = (residuals[id(e)] - r) / h[j]
-        Js = jacobian * sd                                   # per sd of each parameter
-        A, g = Js.T @ Js, Js.T @ r
-        D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-30)))
-        steps = []
-        for lam in (damping, 10 * damping):
-            dz = -np.linalg.solve(A + lam * D, g)
-            steps.append(np.clip(x + dz * sd, lower, upper))
-        if max(np.max(np.abs(s - x) / sd) for s in steps) < 0.01:
+    descents = [_Descent(e) for e in run([[s[n] for n in names] for s in starts]) if e.ok]
+    for iteration in range(iterations):
+        active = [d for d in descents if not d.done]
+        if not active:
             break
-        trials = run(np.array(steps))
-        better = [(float(e.result["objective"]), k, e) for k, e in enumerate(trials)
-                  if e.ok and float(e.result["objective"]) < float(current.result["objective"])]
-        if better:
-            _, k, current = min(better, key=lambda t: t[0])
-            damping = max((damping, 10 * damping)[k] / 10, 1e-9)
-            jacobian = None
-        else:
-            damping *= 100
+        # the Jacobians the active descents need, evaluated together
+        wanted = [d for d in active if d.jacobian is None]
+        offsets = []
+        for d in wanted:
+            x = np.array([d.current.values[n] for n in names])
+            offsets.append(np.where(x + POLISH_STEP_SD * sd > upper, -1.0, 1.0) * POLISH_STEP_SD * sd)
+        jacobian_points = [np.array([d.current.values[n] for n in names]) + np.diag(h) for d, h in zip(wanted, offsets)]
+        columns = run(np.vstack(jacobian_points)) if jacobian_points else []
+        for k, (d, h) in enumerate(zip(wanted, offsets)):
+            r = residuals[id(d.current)]
+            d.jacobian = np.zeros((len(r), len(names)))
+            for j, e in enumerate(columns[k * len(names):(k + 1) * len(names)]):
+                if e.ok:
+                    d.jacobian[:, j] = (residuals[id(e)] - r) / h[j]
+        # two damped steps per descent, evaluated together
+        trial_points, stepping = [], []
+        for d in active:
+            x = np.array([d.current.values[n] for n in names])
+            r = residuals[id(d.current)]
+            Js = d.jacobian * sd                                     # per sd of each parameter
+            A, g = Js.T @ Js, Js.T @ r
+            D = np.diag(np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-30)))
+            steps = []
+            for lam in (d.damping, 10 * d.damping):
+                dz = -np.linalg.solve(A + lam * D, g)
+                dz *= min(1.0, POLISH_MAX_STEP_SD / max(np.max(np.abs(dz)), 1e-300))   # a trust region
+                steps.append(np.clip(x + dz * sd, lower, upper))
+            if max(np.max(np.abs(step - x) / sd) for step in steps) < 0.01:
+                d.done = True
+                continue
+            trial_points += steps
+            stepping.append(d)
+        trials = run(np.array(trial_points)) if trial_points else []
+        for k, d in enumerate(stepping):
+            pair = trials[2 * k:2 * k + 2]
+            better = [(float(e.result["objective"]), j, e) for j, e in enumerate(pair)
+                      if e.ok and float(e.result["objective"]) < float(d.current.result["objective"])]
+            if better:
+                _, j, d.current = min(better, key=lambda t: t[0])
+                d.damping = max((d.damping, 10 * d.damping)[j] / 10, 1e-9)
+                d.jacobian = None
+            else:
+                d.damping *= 100
     return new
 
 

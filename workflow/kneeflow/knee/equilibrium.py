@@ -25,10 +25,17 @@ iteration (slower, noisy where a wrap switches). The perturbed body poses (conta
 velocities, mass-centre velocities) are evaluated in one vectorised batch.
 Steps are limited (``max_step_rad``, ``max_step_m``); a step is accepted when the potential energy
 (ligament strain energy, contact energy, muscle tension times length, gravity, external work)
-decreases, or stays within round-off while the residual decreases. Muscle tensions from
-activations are evaluated at the starting pose (the previous frame when warm-started) and held
-during the solve. Convergence: every generalized force below ``force_tol_n`` (N, translations)
-and ``moment_tol_nm`` (N m, rotations).
+decreases, or stays within round-off while the residual decreases (within 30 tolerances of
+convergence: whenever the residual decreases; elastic-foundation forces along the casting normals
+are not exactly the gradient of the contact energy, and near a solution the energy can rise
+along a good Newton step); where no damped step is accepted, one Levenberg-Marquardt step on the
+residual norm (``residual_fallback``). Muscle tensions from activations are held fixed while
+Newton works and re-evaluated at each refreeze and at each converged pose, until the pose's own
+tensions leave it in equilibrium (``max_tension_updates``): the solution is then a property of
+the loads, not of the starting guess. (Held at the starting pose instead, the demo knee's
+knee-extension frames depended on the warm start's extrapolation error by up to 0.8 mm AP and
+0.8 deg IE, alternating from frame to frame.) Convergence: every generalized force below
+``force_tol_n`` (N, translations) and ``moment_tol_nm`` (N m, rotations).
 """
 
 from __future__ import annotations
