@@ -60,3 +60,25 @@ def test_newton_eberly_closest_point_on_a_sphere_is_radial():
     factors, conv = np.array([row[:3] for row in rows]), np.array([row[3] for row in rows])
     assert conv.all()
     np.testing.assert_allclose(factors[:, 0], r * np.linalg.norm(points, axis=1), rtol=1e-6)
+
+
+def test_polyline_lengths_match_the_segment_sums():
+    from scipy.spatial.transform import Rotation
+
+    from kneeflow.kernels import polyline_lengths
+
+    rng = np.random.default_rng(5)
+    bodies, poses, paths, points = 3, 4, 5, 4
+    rotations = Rotation.random(bodies * poses, random_state=1).as_matrix().reshape(bodies, poses, 3, 3)
+    translations = rng.normal(0, 0.05, size=(bodies, poses, 3))
+    local = rng.normal(0, 0.03, size=(paths, points, 3))
+    body_index = rng.integers(0, bodies, size=(paths, points))
+    valid = rng.uniform(size=(paths, points - 1)) > 0.3
+    constant = rng.uniform(0, 0.01, size=paths)
+    out = polyline_lengths(rotations, translations, local, body_index, valid, constant)
+    expected = np.zeros((poses, paths))
+    for s in range(poses):
+        for i in range(paths):
+            g = [rotations[body_index[i, j], s] @ local[i, j] + translations[body_index[i, j], s] for j in range(points)]
+            expected[s, i] = constant[i] + sum(np.linalg.norm(g[j + 1] - g[j]) for j in range(points - 1) if valid[i, j])
+    np.testing.assert_allclose(out, expected, rtol=1e-14, atol=1e-16)

@@ -248,6 +248,36 @@ def ellipsoid_tangent_points(R: np.ndarray, P: np.ndarray, A2: np.ndarray, VS: n
 
 
 @njit(**_JIT)
+def polyline_lengths(rotations: np.ndarray, translations: np.ndarray, local: np.ndarray, body_index: np.ndarray,
+                     valid: np.ndarray, constant_m: np.ndarray) -> np.ndarray:
+    """Lengths (m, n) of n polylines through body-fixed points at m poses: point j of path i is
+    ``local[i, j]`` (m) in body ``body_index[i, j]``, whose pose s is ``rotations[b, s]`` (3, 3),
+    ``translations[b, s]`` (3,); the segments with ``valid[i, j]`` (n, k - 1) count, plus
+    ``constant_m[i]`` (:class:`kneeflow.knee.fastpaths.FrozenPaths`)."""
+    nb, m = rotations.shape[0], rotations.shape[1]
+    n, k = local.shape[0], local.shape[1]
+    out = np.empty((m, n))
+    for s in range(m):
+        for i in range(n):
+            total = 0.0
+            px = py = pz = 0.0
+            for j in range(k):
+                b = body_index[i, j]
+                R = rotations[b, s]
+                t = translations[b, s]
+                x, y, z = local[i, j, 0], local[i, j, 1], local[i, j, 2]
+                gx = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z + t[0]
+                gy = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z + t[1]
+                gz = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z + t[2]
+                if j > 0 and valid[i, j - 1]:
+                    dx, dy, dz = gx - px, gy - py, gz - pz
+                    total += np.sqrt(dx * dx + dy * dy + dz * dz)
+                px, py, pz = gx, gy, gz
+            out[s, i] = total + constant_m[i]
+    return out
+
+
+@njit(**_JIT)
 def _horner(c: np.ndarray, u: float) -> float:
     out = c[c.shape[0] - 1]
     for k in range(c.shape[0] - 2, -1, -1):
@@ -423,3 +453,5 @@ def warm_up() -> None:
     ellipsoid_tangent_points(one * 2.0, one, one, one, np.ones(1), one / np.sqrt(3.0), 1e-8)
     ellipsoid_fan_direction(one * 2.0, -one, one, one, 4, 2e-13)
     bezier_locate(np.ones((1, 6)), np.ones((1, 5)), np.ones(1), np.ones(1))
+    polyline_lengths(np.ones((1, 1, 3, 3)), np.ones((1, 1, 3)), np.ones((1, 2, 3)), np.zeros((1, 2), dtype=np.int64),
+                     np.ones((1, 1), dtype=np.bool_), np.zeros(1))

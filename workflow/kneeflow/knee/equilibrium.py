@@ -231,32 +231,32 @@ class _Evaluator:
 
     def _path_hessians(self, q: np.ndarray):
         """d2L/dq2 (n_paths, 11, 11) of the frozen ligament and muscle paths at q (or of the
-        polylines when not frozen): mixed central differences with step ``settings.step`` over all
-        coordinate pairs in one pose batch. Computed once per freeze (they change slowly)."""
+        polylines when not frozen), by finite differences of step h = ``settings.step`` in one pose
+        batch of 1 + 2n + n(n-1)/2 poses: the diagonal by central differences
+        (L(q + h e_i) - 2 L(q) + L(q - h e_i)) / h^2, the mixed terms by forward ones
+        (L(q + h e_i + h e_j) - L(q + h e_i) - L(q + h e_j) + L(q)) / h^2 (first-order accurate:
+        a tangent, the residual does not use it). Computed once per freeze (they change slowly)."""
         knee, h = self.knee, self.settings.step
         if self.frozen and self.frozen_paths is not None:
             families = [self.frozen_paths[0], self.frozen_paths[1]]
         else:
             families = [knee.fast_ligaments.polylines, knee.fast_muscles.polylines]
         n = len(q)
-        pairs = [(i, j) for i in range(n) for j in range(i, n)]
-        steps = np.zeros((4 * len(pairs), n))
-        for k, (i, j) in enumerate(pairs):
-            for m, (si, sj) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
-                steps[4 * k + m, i] += si * h
-                steps[4 * k + m, j] += sj * h
+        rows, cols = np.triu_indices(n, 1)
+        eye = h * np.eye(n)
+        steps = np.vstack([eye, -eye, eye[rows] + eye[cols]])      # batch row 0 is q itself
         _, poses = self._batch(q, steps)
-        poses = {b: T[1:] for b, T in poses.items()}
         out = []
-        rows = np.array([i for i, _ in pairs])
-        cols = np.array([j for _, j in pairs])
         for paths in families:
             H = np.zeros((paths.n, n, n))
             if paths.n:
-                L = paths.lengths(poses).reshape(len(pairs), 4, -1)
-                d2 = (L[:, 0] - L[:, 1] - L[:, 2] + L[:, 3]) / (4 * h * h)     # (pairs, n_paths)
-                H[:, rows, cols] = d2.T
-                H[:, cols, rows] = d2.T
+                L = paths.lengths(poses)
+                base, plus, minus, mixed = L[0], L[1:n + 1], L[n + 1:2 * n + 1], L[2 * n + 1:]
+                diagonal = (plus - 2 * base + minus) / (h * h)                   # (n, n_paths)
+                off = (mixed - plus[rows] - plus[cols] + base) / (h * h)          # (pairs, n_paths)
+                H[:, np.arange(n), np.arange(n)] = diagonal.T
+                H[:, rows, cols] = off.T
+                H[:, cols, rows] = off.T
             out.append(H)
         return out
 

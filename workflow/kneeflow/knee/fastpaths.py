@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from ..kernels import polyline_lengths
 from ..ms.kinematics import body_transforms, coordinate_values, joint_transform, rigid_inverse
 from ..ms.osim import GeometryPath, OsimModel
 from ..ms.paths import PathSet, wrap_record
@@ -104,6 +105,10 @@ class FrozenPaths:
         flat_body = body_index.reshape(-1)
         self._by_body = [(b, np.flatnonzero(flat_body == i)) for i, b in enumerate(bodies)]
         self._flat_local = local.reshape(-1, 3)
+        self._local = np.ascontiguousarray(local, dtype=float)
+        self._body_index = np.ascontiguousarray(body_index, dtype=np.int64)
+        self._valid = np.ascontiguousarray(valid, dtype=np.bool_)
+        self._constant = np.ascontiguousarray(np.broadcast_to(constant_m, (self.n,)), dtype=float)
 
     def points(self, poses: dict[str, np.ndarray]) -> np.ndarray:
         """Ground positions (m, n_paths, k, 3)."""
@@ -115,11 +120,13 @@ class FrozenPaths:
         return out.reshape(m, self.n, -1, 3)
 
     def lengths(self, poses: dict[str, np.ndarray]) -> np.ndarray:
+        """Lengths (m, n_paths) at m poses (:func:`kneeflow.kernels.polyline_lengths`)."""
         m = next(iter(poses.values())).shape[0]
         if self.n == 0:
             return np.zeros((m, 0))
-        seg = np.linalg.norm(np.diff(self.points(poses), axis=2), axis=-1)
-        return (seg * self.valid).sum(axis=-1) + self.constant_m
+        T = np.stack([np.broadcast_to(poses[b], (m, 4, 4)) for b in self.bodies])          # (bodies, m, 4, 4)
+        return polyline_lengths(np.ascontiguousarray(T[:, :, :3, :3]), np.ascontiguousarray(T[:, :, :3, 3]),
+                                self._local, self._body_index, self._valid, self._constant)
 
     @classmethod
     def from_items(cls, items: list[list[tuple[str, np.ndarray]]], surface: list[list[bool]],

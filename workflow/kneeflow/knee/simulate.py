@@ -35,8 +35,10 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
     result = SimulationResult(name)
     previous: list[np.ndarray] = []
     n = len(flexions_rad)
+    jump_slope = np.array([JUMP_SLOPE_ROTATION if knee.osim.coordinates[c].motion_type == "rotational"
+                           else JUMP_SLOPE_TRANSLATION_M for c in knee.secondary])
     for k, (flexion, loads, label) in enumerate(zip(flexions_rad, loads_per_frame, labels)):
-        guess = _extrapolate([st.flexion_rad for st in result.states[-3:]], previous[-3:], flexion) \
+        guess = _extrapolate([st.flexion_rad for st in result.states[-3:]], previous[-3:], flexion, jump_slope) \
             if previous else q_start
         start = time.perf_counter()
         frozen = result.states[-1].frozen_paths if result.states else None
@@ -74,10 +76,25 @@ def settle(knee: KneeModel, flexion_rad: float, loads: KneeLoads, settings: Equi
     return lead.states[-1]
 
 
-def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: float) -> np.ndarray:
+#: a solution path whose slope over flexion changes between the last two steps by more than three
+#: times and by more than this (rad per rad of flexion: 3 deg per deg; m per rad: 2 mm per deg)
+#: has jumped (e.g. DM's patella tilting by 6 deg within one degree of flexion at 87 deg): it is
+#: not extrapolated through. Slopes below these are smooth motion or the scatter of solutions
+#: within the equilibrium tolerance along a soft mode (the demo patella's +-0.9 mm in pf_ty).
+JUMP_SLOPE_ROTATION = 3.0
+JUMP_SLOPE_TRANSLATION_M = 0.002 / np.deg2rad(1.0)
+
+
+def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: float,
+                 jump_slope: np.ndarray | None = None) -> np.ndarray:
     """The secondary coordinates at ``flexion`` from the last solutions: Lagrange polynomial in
     flexion through the last (up to three) frames of distinct flexion (quadratic, linear, or the
-    last solution), so that uneven steps and reversals of a measured trial extrapolate sensibly."""
+    last solution), so that uneven steps and reversals of a measured trial extrapolate sensibly.
+
+    ``jump_slope`` (per coordinate): where the slopes dq/dflexion of the last two steps differ by
+    a factor above 3 and by more than this in some coordinate, the path jumped in one of those
+    steps and a polynomial through it would overshoot (quadratically: twice the jump); the last
+    solution is returned instead."""
     points: list[tuple[float, np.ndarray]] = []
     for f, q in zip(reversed(flexions), reversed(solutions)):
         if all(abs(f - g) > 1e-4 for g, _ in points):
@@ -85,6 +102,11 @@ def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: fl
     points = points[:3]
     if len(points) == 1 or all(abs(flexion - f) < 1e-9 for f, _ in points[:1]):
         return points[0][1].copy()
+    if jump_slope is not None and len(points) == 3:
+        (f0, q0), (f1, q1), (f2, q2) = points
+        s1, s2 = np.abs((q0 - q1) / (f0 - f1)), np.abs((q1 - q2) / (f1 - f2))
+        if np.any(np.maximum(s1, s2) > 3 * np.minimum(s1, s2) + jump_slope):
+            return q0.copy()
     guess = np.zeros_like(points[0][1])
     for i, (fi, qi) in enumerate(points):
         weight = 1.0
