@@ -181,17 +181,18 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts
     """Levenberg-Marquardt on the residuals from each of ``starts`` (parameter values; one dict or
     a list): ``function(values)`` returns the objective and ``residuals``, the weighted residual
     vector whose squared norm the objective approximates (sum_d w_d RMS_d against
-    sqrt(sum_d w_d^2 RMS_d^2)). One descent from each start (a multi-start: a single descent from
-    the search's best point can end in a secondary minimum; on the demo, the best design points lie
-    in a basin at the bounds, objective 0.56, while a descent from the 4th distinct start reaches
-    0.49 near the truth). Each iteration: the Jacobian by
+    sqrt(sum_d w_d^2 RMS_d^2)). One descent from each start, the lowest minimum wins (a
+    multi-start: a single descent from the search's best point can end in a secondary minimum; on
+    the demo the best design points lie in a basin at the bounds, objective 0.56, while a descent
+    from its 4th distinct start reaches 0.49 next to the truth). Each iteration: the Jacobian by
     forward differences of ``POLISH_STEP_SD`` sd per parameter (backwards at an upper bound; a
     failed column holds its parameter), then the steps at damping lambda and 10 lambda
-    (Marquardt's diagonal scaling, in units of sd, clipped to the bounds); the better one is taken
-    when it lowers the objective itself (lambda / 10), else lambda x 100 and the next iteration
-    reuses the Jacobian. At most ``iterations`` steps; a descent stops early when a step would move
-    no parameter by 0.01 sd. The points of all descents of an iteration are evaluated together (in
-    parallel) and are the same whatever ``workers``. Returns every evaluation (phase "polish")."""
+    (Marquardt's diagonal scaling, in units of sd, at most ``POLISH_MAX_STEP_SD`` per parameter,
+    clipped to the bounds); the better one is taken when it lowers the objective itself
+    (lambda / 10), else lambda x 100 and the next iteration reuses the Jacobian. At most
+    ``iterations`` steps; a descent stops early when a step would move no parameter by 0.01 sd.
+    The points of all descents of an iteration are evaluated together (in parallel) and are the
+    same whatever ``workers``. Returns every evaluation (phase "polish")."""
     names = [p.name for p in parameters]
     lower = np.array([p.lower for p in parameters])
     upper = np.array([p.upper for p in parameters])
