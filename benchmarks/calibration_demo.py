@@ -9,7 +9,7 @@ Needs the demo's assembled knee and measured trial (``make run`` makes them):
 ``results/demo/knee/knee.osim``, ``resources/demo/trials/knee_extension_kinematics.csv``,
 ``resources/demo/truth/ligament_properties.json``.
 
-Usage: ``.venv/bin/python benchmarks/calibration_demo.py [--speedup-points 16] [--skip-calibration]``
+Usage: ``.venv/bin/python benchmarks/calibration_demo.py [--speedup-points 64] [--skip-calibration]``
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ TRUTH = REPO / "resources" / "demo" / "truth" / "ligament_properties.json"
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--speedup-points", type=int, default=16)
+    parser.add_argument("--speedup-points", type=int, default=64, help="design size of the speed-up (the calibration's own: 64)")
     parser.add_argument("--skip-calibration", action="store_true", help="only the speed-up")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_demo.json"))
     args = parser.parse_args(argv)
