@@ -28,8 +28,8 @@ import pandas as pd
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
 from .identifiability import parameter_identifiability, sensitivity_jacobian
-from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube, polish,
-                     refine, timed_call)
+from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube,
+                     polish, refine, timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
 from .trial import DOFS, TrialLoads, kinematic_error, model_kinematics, simulate_trial

@@ -216,6 +216,9 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts
                 progress(e, len(new), most)
         return done
 
+    def point(d: _Descent) -> np.ndarray:
+        return np.array([d.current.values[n] for n in names])
+
     descents = [_Descent(e) for e in run([[s[n] for n in names] for s in starts]) if e.ok]
     for iteration in range(iterations):
         active = [d for d in descents if not d.done]
@@ -223,12 +226,8 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts
             break
         # the Jacobians the active descents need, evaluated together
         wanted = [d for d in active if d.jacobian is None]
-        offsets = []
-        for d in wanted:
-            x = np.array([d.current.values[n] for n in names])
-            offsets.append(np.where(x + POLISH_STEP_SD * sd > upper, -1.0, 1.0) * POLISH_STEP_SD * sd)
-        jacobian_points = [np.array([d.current.values[n] for n in names]) + np.diag(h) for d, h in zip(wanted, offsets)]
-        columns = run(np.vstack(jacobian_points)) if jacobian_points else []
+        offsets = [np.where(point(d) + POLISH_STEP_SD * sd > upper, -1.0, 1.0) * POLISH_STEP_SD * sd for d in wanted]
+        columns = run(np.vstack([point(d) + np.diag(h) for d, h in zip(wanted, offsets)])) if wanted else []
         for k, (d, h) in enumerate(zip(wanted, offsets)):
             r = residuals[id(d.current)]
             d.jacobian = np.zeros((len(r), len(names)))
@@ -238,7 +237,7 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts
         # two damped steps per descent, evaluated together
         trial_points, stepping = [], []
         for d in active:
-            x = np.array([d.current.values[n] for n in names])
+            x = point(d)
             r = residuals[id(d.current)]
             Js = d.jacobian * sd                                     # per sd of each parameter
             A, g = Js.T @ Js, Js.T @ r

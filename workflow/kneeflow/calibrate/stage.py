@@ -35,8 +35,8 @@ from .measured import read_measured_kinematics
 from .parameters import parameter_space
 from .trial import TrialLoads, read_muscle_forces
 
-SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch", "seed", "workers", "dofs", "weights",
-                "frame_stride", "max_failed_fraction", "identifiable_within_sd", "contact", "derived_meshes", "posture", "activation",
+SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch", "seed",
+                "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd", "contact", "derived_meshes", "posture", "activation",
                 "gravity", "equilibrium", "fe",
                 "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
@@ -47,9 +47,8 @@ def settings_from_config(section: dict) -> CalibrationSettings:
     if unknown:
         raise InputError(None, f"calibration config: {', '.join(unknown)}", f"only {', '.join(sorted(SECTION_KEYS))}")
     kwargs = {}
-    for key, kind, low in (("design_points", int, 2), ("refinement_calls", int, 0), ("polish_iterations", int, 0), ("polish_starts", int, 1),
-                           ("batch", int, 1),
-                           ("seed", int, 0), ("workers", int, 1)):
+    for key, kind, low in (("design_points", int, 2), ("refinement_calls", int, 0), ("polish_iterations", int, 0),
+                           ("polish_starts", int, 1), ("batch", int, 1), ("seed", int, 0), ("workers", int, 1)):
         if key in section:
             value = section[key]
             if not isinstance(value, int) or value < low:

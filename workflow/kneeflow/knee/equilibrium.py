@@ -642,7 +642,8 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         if settings.max_tension_updates:
             ev.fixed_muscle_forces = None    # and the tensions those of q (held from here on)
         g, K, state = ev.evaluate(q)
-        ev.fixed_muscle_forces = state.muscle_force_n.copy()
+        if settings.max_tension_updates:
+            ev.fixed_muscle_forces = state.muscle_force_n.copy()
         if inherited and ev.observed_defect is None:
             ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
     residual_mode = False               # after a residual fallback step: steps judged by |g| only

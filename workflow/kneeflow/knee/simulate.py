@@ -79,8 +79,7 @@ def settle(knee: KneeModel, flexion_rad: float, loads: KneeLoads, settings: Equi
 #: a solution path whose slope over flexion changes between the last two steps by more than three
 #: times and by more than this (rad per rad of flexion: 3 deg per deg; m per rad: 2 mm per deg)
 #: has jumped (e.g. DM's patella tilting by 6 deg within one degree of flexion at 87 deg): it is
-#: not extrapolated through. Slopes below these are smooth motion or the scatter of solutions
-#: within the equilibrium tolerance along a soft mode (the demo patella's +-0.9 mm in pf_ty).
+#: not extrapolated through. Slopes below these are smooth motion.
 JUMP_SLOPE_ROTATION = 3.0
 JUMP_SLOPE_TRANSLATION_M = 0.002 / np.deg2rad(1.0)
 
