@@ -1,8 +1,9 @@
 """Analytic contact tangents (``contact_stiffness``) of both contact models against central
 differences of the generalized contact force.
 
-Q_i(q) = sum_k f_k(q) . (A_i [c_k; 1]), f_k = R(q) F_k (the triangle forces in the target frame at
-the pose X(q)), with A = dX/dq at q0 held fixed (the tangent neglects dA/dq); K_fd = -dQ/dq by
+Q_i(q) = sum_k f_k(q) . (A_i [c_k; 1]), f_k = R(q) F_k (the result's applied forces in the target
+frame at the pose X(q): the triangle forces of elastic foundation, the nodal forces of finite-element
+contact), with A = dX/dq at q0 held fixed (the tangent neglects dA/dq); K_fd = -dQ/dq by
 central differences. X(q) is a rigid motion of the casting about a pivot near the contact:
 translation q[:3] (m) and rotation vector q[3:] / L (rad), so that every entry of K is in N/m and
 the norm weighs the rotational block (L about the contact radius).
@@ -34,8 +35,9 @@ def _pose(q: np.ndarray, X0: np.ndarray, pivot: np.ndarray, length: float) -> np
 
 def _generalized_force(model, X: np.ndarray, A: np.ndarray):
     result = model.evaluate(X)
-    f = result.triangle_force_n @ X[:3, :3].T
-    c = np.c_[result.triangle_centre_m, np.ones(len(f))]
+    points, forces = result.applied_forces()
+    f = forces @ X[:3, :3].T
+    c = np.c_[points, np.ones(len(f))]
     return np.einsum("iab,kb,ka->i", A[:, :3, :], c, f), result
 
 
@@ -197,13 +199,42 @@ def test_finite_element_tangent_matches_finite_differences(order, target):
     np.testing.assert_array_equal(active, np.flatnonzero(result.extra["node_pressure_pa"] > 0))
     K = model.contact_stiffness(result, X0, A)
     error = _relative(K, K_fd)
-    assert error < 5e-3, error
-    assert _asymmetry(K) < 0.03 and abs(_asymmetry(K) - _asymmetry(K_fd)) < 5e-3
+    assert error < 1e-6, error
+    # the applied forces are minus the strain energy's gradient: the tangent is its Hessian,
+    # symmetric (the finite differences' asymmetry is their own round-off); on a distance grid
+    # they follow its continuous gradient field, a gradient to O(spacing^2 / R)
+    assert abs(_asymmetry(K) - _asymmetry(K_fd)) < 1e-6
+    assert _asymmetry(K) < (1e-6 if target == "exact" else 5e-3)
     assert K[2, 2] > 0
-    assert _relative(model.contact_stiffness(result, X0, A, geometric=False), K_fd) > 10 * error
+    # the material part (normals held) is positive semi-definite; the turn of the sphere's normal
+    # (geometric) is not: sliding over a convex target
+    K_material = model.contact_stiffness(result, X0, A, geometric=False)
+    if target == "exact":
+        assert np.linalg.eigvalsh(K_material).min() > -1e-9 * np.abs(K_material).max()
+    assert _relative(K_material, K_fd) > 10 * error
     # the tangent is that of the result passed in, not of the model's last pose
     model.evaluate(_fe_pose(80e-6))
     np.testing.assert_allclose(model.contact_stiffness(result, X0, A), K, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("order", ["P1", "P2"])
+def test_finite_element_forces_are_minus_the_energy_gradient(order):
+    """Q = -dE/dq: the generalized force of the applied forces against central differences of
+    the strain energy 1/2 p'Cp over the pose (a rigid motion of the block about a pivot)."""
+    model = _fe_model(order)
+    X0 = _fe_pose(60e-6)
+    pivot, length, step = np.array([0.0, 0.0, -R_FE - 5e-3]), 2e-3, 1e-8
+    A = np.stack([(_pose(step * e, X0, pivot, length) - _pose(-step * e, X0, pivot, length)) / (2 * step)
+                  for e in np.eye(6)])
+    energy = [[model.evaluate(_pose(sign * step * e, X0, pivot, length)).extra["energy_j"] for sign in (1, -1)]
+              for e in np.eye(6)]
+    gradient = np.array([(plus - minus) / (2 * step) for plus, minus in energy])
+    Q, result = _generalized_force(model, X0, A)
+    assert result.extra["energy_j"] > 0
+    np.testing.assert_allclose(Q, -gradient, rtol=1e-5, atol=1e-6 * np.abs(Q).max())
+    # the applied force's resultant is the reported (casting-normal) one to within the normals' angle
+    applied = result.applied_forces()[1].sum(axis=0)
+    assert np.linalg.norm(applied - result.force_n) < 0.05 * np.linalg.norm(result.force_n)
 
 
 def test_finite_element_tangent_is_zero_without_contact():

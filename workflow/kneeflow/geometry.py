@@ -251,3 +251,20 @@ class SignedDistanceGrid:
                                        float(self.spacing_m), points.reshape(-1, 3), bool(gradient))
         value = value.reshape(shape[:-1])
         return (value, grad.reshape(shape)) if gradient else value
+
+    def normal_field(self, points: np.ndarray, derivative: bool = False):
+        """A continuous gradient field (n, 3) at points (n, 3): the nodes' central-difference
+        gradients of the distance (one-sided at the grid's faces) interpolated trilinearly, and with
+        ``derivative`` its Jacobian (n, 3, 3), [a, b] = d g_a / d x_b (about the surface's
+        curvature). The trilinear field's own gradient (:meth:`__call__`) jumps across cell faces
+        (by about spacing / R); forces along this one do not."""
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
+        if not hasattr(self, "_flat_gradients"):
+            nodal = np.gradient(np.asarray(self.values_m, float), self.spacing_m)
+            self._flat_gradients = [np.ascontiguousarray(g).reshape(-1) for g in nodal]
+            self._shape_array = np.asarray(self.shape, dtype=np.int64)
+        origin = np.asarray(self.origin_m, dtype=float)
+        looked = [trilinear_lookup(g, self._shape_array, origin, float(self.spacing_m), points, bool(derivative))
+                  for g in self._flat_gradients]
+        field = np.stack([v for v, _ in looked], axis=1)
+        return (field, np.stack([d for _, d in looked], axis=1)) if derivative else field

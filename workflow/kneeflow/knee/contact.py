@@ -68,6 +68,9 @@ class ContactResult:
     ``pressure_pa`` and ``depth_m`` are per casting triangle; ``triangle_force_n`` is the force
     the target exerts on each casting triangle; ``force_n``/``moment_nm`` their sum and moment
     about the casting frame's origin (the force on the target body is the opposite).
+    ``work_points_m`` / ``work_forces_n`` (casting frame): the point forces whose virtual work is
+    the generalized contact force (:meth:`applied_forces`); None: the triangle forces at the
+    triangle centres.
     """
 
     pressure_pa: np.ndarray
@@ -76,6 +79,17 @@ class ContactResult:
     triangle_area_m2: np.ndarray
     triangle_centre_m: np.ndarray
     extra: dict = field(default_factory=dict)
+    work_points_m: np.ndarray | None = None
+    work_forces_n: np.ndarray | None = None
+
+    def applied_forces(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points (k, 3) m, forces (k, 3) N), casting frame: the forces the contact applies in the
+        equilibrium (finite-element contact: the nodal forces that are minus the gradient of its
+        strain energy; elastic foundation: the loaded triangles' forces at their centres)."""
+        if self.work_forces_n is not None:
+            return self.work_points_m, self.work_forces_n
+        loaded = np.flatnonzero(self.pressure_pa > 0)
+        return self.triangle_centre_m[loaded], self.triangle_force_n[loaded]
 
     @property
     def force_n(self) -> np.ndarray:
@@ -131,6 +145,22 @@ def target_gradient(target, points: np.ndarray, step_m: float = 1e-6) -> np.ndar
     offsets = step_m * np.vstack([np.eye(3), -np.eye(3)])                     # (6, 3)
     values = np.asarray(target((points[None] + offsets[:, None]).reshape(-1, 3)), float).reshape(6, -1)
     return ((values[:3] - values[3:]) / (2 * step_m)).T
+
+
+def target_normal(target, points: np.ndarray, derivative: bool = False, step_m: float = 1e-6):
+    """The direction field (n, 3) along which a rigid target pushes at points (n, 3): grad phi,
+    continuous (a :class:`SignedDistanceGrid`'s :meth:`~SignedDistanceGrid.normal_field`, else
+    :func:`target_gradient`), and with ``derivative`` its Jacobian (n, 3, 3), [a, b] = d g_a / d x_b
+    (the grid's own, else central differences over ``step_m``)."""
+    points = np.asarray(points, float)
+    if isinstance(target, SignedDistanceGrid):
+        return target.normal_field(points, derivative)
+    field = target_gradient(target, points)
+    if not derivative:
+        return field
+    shifted = (points[None] + step_m * np.vstack([np.eye(3), -np.eye(3)])[:, None]).reshape(-1, 3)
+    g = target_gradient(target, shifted).reshape(6, len(points), 3)
+    return field, ((g[:3] - g[3:]) / (2 * step_m)).transpose(1, 2, 0)
 
 
 def force_rotation_stiffness(dX_dq: np.ndarray, centres_m: np.ndarray, forces_n: np.ndarray) -> np.ndarray:

@@ -74,7 +74,7 @@ import scipy.sparse as sp
 import trimesh
 
 from ..geometry import SignedDistanceGrid
-from .contact import ContactResult, force_rotation_stiffness, target_gradient, transform_points
+from .contact import ContactResult, target_gradient, target_normal, transform_points
 
 __all__ = ["FiniteElementContact", "tetrahedralize", "resurface", "hertz_sphere"]
 
@@ -404,6 +404,9 @@ class FiniteElementContact:
     ``timings_s``.
     """
 
+    #: the applied forces are minus the gradient of the strain energy (:meth:`_energy_forces`)
+    conservative = True
+
     def __init__(self, solid: trimesh.Trimesh, target, youngs_modulus_pa: float, poisson_ratio: float, *,
                  articular_direction=None, fixed: FaceRule = None, candidates: FaceRule = None,
                  order: str = "P1", mesh_size_m: float = 3e-3, contact_mesh_size_m: float | None = None,
@@ -475,7 +478,6 @@ class FiniteElementContact:
         self._warm_y = np.zeros(len(self.nodes))
         self.last_pressure: np.ndarray | None = None
         self._displacement: np.ndarray | None = None
-        self._work_moments_cache: np.ndarray | None = None
 
     # ---------------------------------------------------------------- construction
 
@@ -781,6 +783,7 @@ class FiniteElementContact:
         self.last_pressure = pressure
         self._displacement = None
         result = self._result(pressure, depth)
+        self._energy_forces(result, T, pressure, overlap)
         result.extra.update(info)
         loaded = pressure > 1e-9 * max(float(pressure.max(initial=0.0)), 1e-300)
         result.extra["contact_area_m2"] = float(self._node_area[loaded].sum())
@@ -788,24 +791,49 @@ class FiniteElementContact:
                              "time_s": time.perf_counter() - t0})
         return result
 
+    def _energy_forces(self, result: ContactResult, T: np.ndarray, pressure: np.ndarray, overlap: np.ndarray) -> None:
+        """The strain energy and the forces that are minus its gradient, on ``result``.
+
+        The solved pressure minimises 1/2 p'Cp - b'p over p >= 0 with b = M d (d_m = -phi(T x_m),
+        the overlap at pressure node m), so the strain energy is E = 1/2 p'Cp = 1/2 p'(M d) and,
+        by the envelope theorem, dE/dd = M p =: w. With dd_m = -grad phi(T x_m) . d(T x_m), minus
+        the gradient of E over the pose is the work of the point forces w_m grad phi(T x_m) at the
+        nodes x_m: along the rigid target's normal, as frictionless contact against a rigid body.
+        (A distance grid's continuous gradient field, :func:`~kneeflow.knee.contact.target_normal`,
+        stands for grad phi: the trilinear field's own gradient jumps across its cells' faces; the
+        forces are then the energy's gradient to O(spacing^2 / R).) The forces along the casting's
+        own normals (the triangle forces, reported) are not a gradient where the two surfaces'
+        normals differ, and an equilibrium solve guided by the energy then stalls (the demo insert
+        near 58 deg of flexion, its internal rotation flipping by 2 deg between frames)."""
+        w = self.M @ pressure
+        nodes = np.flatnonzero(w != 0.0)
+        points = self.node_position_m[nodes]
+        grad = target_normal(self.target, transform_points(T, points)) if len(nodes) else np.zeros((0, 3))
+        result.work_points_m = points
+        result.work_forces_n = (w[nodes, None] * grad) @ T[:3, :3]       # casting frame: R' grad
+        result.extra["work_nodes"] = nodes
+        result.extra["energy_j"] = 0.5 * float(pressure @ (self.M @ overlap))
+
     def contact_stiffness(self, result: ContactResult, casting_to_target: np.ndarray, dX_dq: np.ndarray,
                           *, geometric: bool = True) -> np.ndarray:
         """Contact tangent K = -dQ/dq (n, n; N/m, N, N m per unit of q) at the pose of ``result``.
 
-        Q_i = sum_t f_t . v_ti, f_t = R F_t (R = X[:3, :3], F_t = result.triangle_force_n[t]),
-        v_ti = A_i[:3, :3] c_t + A_i[:3, 3] (X = ``casting_to_target``, A = ``dX_dq`` (n, 4, 4),
-        c_t the triangle centres); dA/dq is neglected. F is linear in the nodal pressure,
-        Q = W p, and on the active set (``result.extra["active_nodes"]``, p > 0) the polished
-        pressure solves C_AA p_A = (M d)_A, d_m = -phi(X x_m), so
+        Q_i = sum_m w_m g_m . v_mi: the applied forces of :meth:`_energy_forces` (w = M p, g_m =
+        grad phi(X x_m), target frame), v_mi = A_i [x_m; 1] (X = ``casting_to_target``, A =
+        ``dX_dq`` (n, 4, 4), x_m the pressure nodes; g: :func:`~kneeflow.knee.contact.target_normal`);
+        dA/dq is neglected. On the active set
+        (``result.extra["active_nodes"]``, p > 0) the polished pressure solves C_AA p_A = (M d)_A,
+        d_m = -phi(X x_m), so dp_A = C_AA^-1 M_A D with D_mj = dd_m/dq_j = -grad phi . v_mj, and
+        the material part is the strain energy's Hessian at fixed normals,
 
-            K = -W_A C_AA^-1 M_A D,   D_mj = dd_m/dq_j = -grad phi(X x_m) . (A_j [x_m; 1])
+            K = -(g . V)' M_{:A} C_AA^-1 M_{A:} D   (symmetric, positive semi-definite where g is
+                                                    grad phi: an analytic target; to O(h^2 / R)
+                                                    on a distance grid of spacing h),
 
-        (Cholesky of C_AA), plus with ``geometric=True`` (default, the exact derivative) the
-        rotation of the forces with X, K_ij -= sum_t v_ti . (A_j[:3, :3] F_t). With
-        ``geometric=False`` grad phi is replaced by -R n_m (the nodal normal, as the force) and
-        the rotation term dropped: the material part only (close to symmetric, ~1e-3; the
-        exact tangent is as asymmetric as the model's finite-difference one, ~1e-2 in the tests).
-        Cost: one Cholesky of C_AA, a few small products (well under one :meth:`evaluate`).
+        (Cholesky of C_AA), plus with ``geometric=True`` (default, the exact derivative) the turn
+        of the target's normal along the motion, K_ij -= sum_m w_m v_mi . H_m v_mj (H_m = dg/dx at
+        X x_m). Cost: one
+        Cholesky of C_AA and a few small products (well under one :meth:`evaluate`).
         """
         from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
@@ -817,41 +845,25 @@ class FiniteElementContact:
         active = np.flatnonzero(pressure > 0) if active is None else np.asarray(active, int)
         if len(active) == 0:
             return np.zeros((n, n))
-        R = X[:3, :3]
-        # Q_i = -sum_b p_b Z_b : (R' A_i[:3, :]) (Z_b constant, casting frame): W_A = dQ/dp_A
-        B = np.einsum("ba,ibc->iac", R, A[:, :3, :]).reshape(n, 12)
-        W = -B @ self._work_moments()[active].T                               # (n, |A|)
-        # (M D)_A, D_mj = -grad phi(X x_m) . (A_j [x_m; 1]) on the nodes coupled to A by M
         M_A = self.M[active]
-        support = np.unique(M_A.indices)
+        support = np.unique(M_A.indices)                                  # nodes coupled to A by M
         x = np.c_[self.node_position_m[support], np.ones(len(support))]
-        grad = target_gradient(self.target, transform_points(X, x[:, :3])) if geometric \
-            else -self.node_normal[support] @ R.T
-        D = np.zeros((len(self.nodes), n))
-        D[support] = -(grad[:, :, None] * x[:, None, :]).reshape(-1, 12) @ A[:, :3, :].reshape(n, 12).T
-        rhs = M_A @ D
+        points = transform_points(X, x[:, :3])
+        normal, hessian = target_normal(self.target, points, derivative=True)  # (s, 3), (s, 3, 3)
+        V = np.einsum("iab,mb->mia", A[:, :3, :], x)                       # v_mi (s, n, 3)
+        D = -np.einsum("ma,mia->mi", target_gradient(self.target, points), V)   # (s, n): the gap's own
+        rhs = M_A[:, support].toarray() @ D                               # (M D)_A (|A|, n)
         C = self._C[np.ix_(active, active)]
-        with _single_threaded_blas():                                         # small dense algebra
+        with _single_threaded_blas():                                     # small dense algebra
             try:
                 dp = cho_solve(cho_factor(C), rhs)
             except LinAlgError:
                 dp = np.linalg.lstsq(C, rhs, rcond=None)[0]
-        K = -W @ dp
+        K = -np.einsum("ma,mia->mi", normal, V).T @ (M_A[:, support].toarray().T @ dp)
         if geometric:
-            K += force_rotation_stiffness(A, result.triangle_centre_m, result.triangle_force_n)
+            w = (self.M @ pressure)[support]
+            K -= np.einsum("m,mia,mab,mjb->ij", w, V, hessian, V)
         return K
-
-    def _work_moments(self) -> np.ndarray:
-        """Z (pressure nodes, 12): the virtual work of the triangle forces is
-        sum_t F_t . (B [c_t; 1]) = -sum_b p_b Z_b : B for any 3x4 B, Z_b = sum_t N_tb (x) [c_t; 1],
-        N_tb = sum_a w[t, a, b] n_a (computed once)."""
-        if self._work_moments_cache is None:
-            N = np.einsum("tab,tac->tbc", self._triangle_weights, self.surface_normal[self._triangle_local])
-            c = np.c_[self.triangle_centre_m, np.ones(len(self.triangle_centre_m))]
-            Z = np.zeros((len(self.surface_points_m), 3, 4))
-            np.add.at(Z, self._triangle_local, N[:, :, :, None] * c[:, None, None, :])
-            self._work_moments_cache = Z[self.nodes].reshape(len(self.nodes), 12)
-        return self._work_moments_cache
 
     def _result(self, pressure: np.ndarray, depth: np.ndarray) -> ContactResult:
         p_all = np.zeros(len(self.surface_points_m))

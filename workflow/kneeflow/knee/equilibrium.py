@@ -169,6 +169,10 @@ class _Evaluator:
         self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
         self.frozen = settings.path_derivative == "frozen"
+        # every contact's forces are minus its energy's gradient (finite-element contact): the
+        # energy is then the problem's potential (frozen paths, held tensions) and a step that
+        # lowers it is taken even near convergence, where otherwise only the residual decides
+        self.conservative = all(getattr(pair.model, "conservative", False) for pair in knee.contacts)
         if settings.path_derivative not in ("frozen", "central"):
             raise ValueError(f"path_derivative must be 'frozen' or 'central', got {settings.path_derivative!r}")
         if self.frozen and not (knee.fast_ligaments.freezable(names) and knee.fast_muscles.freezable(names)):
@@ -492,12 +496,13 @@ def _target_forces(X: np.ndarray, result) -> np.ndarray:
 
 
 def _contact_virtual_work(X0: np.ndarray, A: np.ndarray, result):
-    """Q_i = sum_k f_k . (A_i [c_k; 1]) with f_k in the target frame; returns (Q, moment matrix)."""
-    loaded = np.flatnonzero(result.pressure_pa > 0)
-    if not len(loaded):
+    """Q_i = sum_k f_k . (A_i [c_k; 1]) over the result's applied forces f_k (target frame) at
+    their points c_k (:meth:`ContactResult.applied_forces`); returns (Q, moment matrix)."""
+    points, forces = result.applied_forces()
+    if not len(forces):
         return np.zeros(A.shape[0]), None
-    f = result.triangle_force_n[loaded] @ X0[:3, :3].T
-    c = np.c_[result.triangle_centre_m[loaded], np.ones(len(loaded))]
+    f = forces @ X0[:3, :3].T
+    c = np.c_[points, np.ones(len(points))]
     M = f.T @ c                                            # (3, 4)
     return np.einsum("iab,ab->i", A[:, :3, :], M), M
 
@@ -691,7 +696,8 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                 roundoff = tolerance * max(abs(state.elastic_energy_j), 1.0)
                 rise = max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
                 lower = ev.scaled_norm(g_new) < ev.scaled_norm(g)
-                if (lower and (decrease <= rise or ev.near(g))) or (decrease < -roundoff and not ev.near(g)):
+                if (lower and (decrease <= rise or ev.near(g))) or \
+                        (decrease < -roundoff and (ev.conservative or not ev.near(g))):
                     accepted = True
                     break
             if accepted:
