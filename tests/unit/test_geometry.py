@@ -1,4 +1,5 @@
-"""Signed distance grids: exact values near the surface, signed far field, trilinear gradient."""
+"""Signed distance grids: exact values near the surface, signed far field, trilinear gradient,
+continuous normal field."""
 
 import numpy as np
 import trimesh
@@ -48,6 +49,36 @@ def test_gradient_is_the_derivative_of_the_trilinear_field():
         # cell faces make the derivative one-sided at a few points: compare the bulk
         close = np.abs(numeric - gradient[:, axis]) < 1e-6
         assert close.mean() > 0.97
+
+
+def test_normal_field_is_continuous_and_radial():
+    """The continuous gradient field: the sphere's radial unit normal near its surface (to the
+    grid's resolution), no jump across a cell face (where the trilinear gradient jumps), and its
+    Jacobian the derivative of the field (about (I - n n') / R on the sphere)."""
+    grid = _sphere_grid(band_m=4e-3)
+    rng = np.random.default_rng(2)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = directions * (0.02 + rng.uniform(-1e-3, 1e-3, 200))[:, None]
+    field, jacobian = grid.normal_field(points, derivative=True)
+    assert np.abs(field - directions).max() < 0.02
+    # across a cell face (x = a node plane): the field is continuous, the trilinear gradient is not
+    face = grid.origin_m[0] + grid.spacing_m * np.round((0.02 - grid.origin_m[0]) / grid.spacing_m)
+    across = np.array([[face - 1e-9, 0.0013, 0.0007], [face + 1e-9, 0.0013, 0.0007]])
+    smooth = grid.normal_field(across)
+    _, trilinear = grid(across, gradient=True)
+    assert np.abs(smooth[1] - smooth[0]).max() < 1e-6
+    assert np.abs(trilinear[1] - trilinear[0]).max() > 3e-4          # ~ spacing / (2 R)
+    # the Jacobian: central differences of the field (inside the cells), and the sphere's curvature
+    h = 1e-8
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = h
+        numeric = (grid.normal_field(points + e) - grid.normal_field(points - e)) / (2 * h)
+        close = np.abs(numeric - jacobian[:, :, axis]).max(axis=1) < 1e-3 * 50
+        assert close.mean() > 0.97
+    projector = np.eye(3) - directions[:, :, None] * directions[:, None, :]
+    assert np.median(np.abs(jacobian - projector / 0.02).max(axis=(1, 2))) < 0.3 / 0.02
 
 
 def test_vtu_tetrahedra_round_trip(tmp_path):
