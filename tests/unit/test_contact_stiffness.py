@@ -136,6 +136,31 @@ def test_elastic_foundation_tangent_matches_finite_differences(target, law, laye
     assert _relative(K_material, K_fd) > 10 * error
 
 
+@pytest.mark.parametrize("target", ["exact", "grid"])
+def test_conservative_elastic_foundation(target):
+    """``force_direction="target"``: the forces along the target's normal field are minus the
+    stored energy's gradient (exactly on an analytic target, to O(h^2 / R) on a distance grid),
+    the tangent matches central differences and is symmetric."""
+    sdf = _ExactSphere(R_EF) if target == "exact" else _sphere_grid()
+    model = ElasticFoundationContact(_plane(0.012, 96), sdf, Layer(E_UHMWPE, NU_UHMWPE, H_LAYER),
+                                     force_direction="target")
+    assert model.conservative
+    X0 = _ef_pose(0.2e-3)
+    pivot, length, step = np.array([0.0, 0.0, -R_EF - 5e-3]), 5e-3, 1e-8
+    A, K_fd, result = _check(model, X0, pivot=pivot, length=length, step=step)
+    K = model.contact_stiffness(result, X0, A)
+    exact = target == "exact"
+    assert _relative(K, K_fd) < (1e-7 if exact else 1e-3)
+    assert _asymmetry(K) < (1e-9 if exact else 5e-4)
+    energy = [[model.evaluate(_pose(sign * step * e, X0, pivot, length)).extra["energy_j"] for sign in (1, -1)]
+              for e in np.eye(6)]
+    gradient = np.array([(plus - minus) / (2 * step) for plus, minus in energy])
+    Q, _ = _generalized_force(model, X0, A)
+    assert np.linalg.norm(Q + gradient) < (1e-8 if exact else 1e-3) * np.linalg.norm(Q)
+    with pytest.raises(ValueError, match="force_direction"):
+        ElasticFoundationContact(_plane(0.012, 8), sdf, Layer(E_UHMWPE, NU_UHMWPE, H_LAYER), force_direction="up")
+
+
 def test_elastic_foundation_tangent_is_zero_without_contact():
     model = _ef_model("exact", "linear")
     X0 = _ef_pose(-0.5e-3)                    # 0.5 mm clear of the sphere

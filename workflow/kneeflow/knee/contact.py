@@ -179,13 +179,23 @@ class ElasticFoundationContact:
     layer's thickness is a scalar or one value per casting triangle (variable thickness, e.g.
     cartilage over bone as OpenSim-JAM's ``use_variable_thickness``; for the target layer, its
     thickness where each casting triangle meets it).
+
+    ``force_direction``: ``"casting"`` (default, OpenSim-JAM's: each loaded triangle pushed along
+    its own inward normal) or ``"target"``: along the target's continuous normal field
+    (:func:`target_normal`), the forces then minus the gradient of the stored energy (to
+    O(spacing^2 / R) on a distance grid): ``conservative``, so an equilibrium solve may follow
+    the energy to convergence.
     """
 
     def __init__(self, casting: trimesh.Trimesh, target: trimesh.Trimesh | SignedDistanceGrid,
                  casting_layer: Layer, target_layer: Layer | None = None, law: str = "linear",
-                 grid_spacing_m: float = 0.5e-3):
+                 grid_spacing_m: float = 0.5e-3, force_direction: str = "casting"):
         if law not in ("linear", "nonlinear"):
             raise ValueError(f"law must be 'linear' or 'nonlinear', got {law!r}")
+        if force_direction not in ("casting", "target"):
+            raise ValueError(f"force_direction must be 'casting' or 'target', got {force_direction!r}")
+        self.force_direction = force_direction
+        self.conservative = force_direction == "target"
         self.law = law
         self.casting = casting
         self.centres_m = np.asarray(casting.triangles_center)
@@ -248,9 +258,10 @@ class ElasticFoundationContact:
         """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame).
 
         Each loaded triangle is pushed along its own inward normal (-n, fixed in the casting body,
-        as OpenSim-JAM's ``Smith2018ArticularContactForce``). The target's distance-field gradient
-        would make the force exactly conservative, but a trilinear field's gradient jumps across
-        grid cells, and the force with it; the normal keeps the force continuous in the pose.
+        as OpenSim-JAM's ``Smith2018ArticularContactForce``): the reported triangle forces. The
+        trilinear distance field's own gradient would make the force exactly conservative but
+        jumps across grid cells; with ``force_direction="target"`` the applied forces
+        (``work_forces_n``) follow the field's continuous normal instead (:func:`target_normal`).
         """
         X = np.asarray(casting_to_target, float)
         depth_m = self._depth_bound(X)
@@ -263,9 +274,15 @@ class ElasticFoundationContact:
         force[near] = -(pressure[near] * self.areas_m2[near])[:, None] * self.normals[near]
         loaded = near[pressure[near] > 0]
         energy = float(self.energy(depth_m[loaded], loaded).sum()) if len(loaded) else 0.0
-        return ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
-                             triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m,
-                             extra={"energy_j": energy})
+        result = ContactResult(pressure_pa=pressure, depth_m=depth_m, triangle_force_n=force,
+                               triangle_area_m2=self.areas_m2, triangle_centre_m=self.centres_m,
+                               extra={"energy_j": energy})
+        if self.conservative:
+            normal = target_normal(self.target, transform_points(X, self.centres_m[loaded])) if len(loaded) \
+                else np.zeros((0, 3))
+            result.work_points_m = self.centres_m[loaded]
+            result.work_forces_n = ((pressure[loaded] * self.areas_m2[loaded])[:, None] * normal) @ X[:3, :3]
+        return result
 
     #: triangles whose depth is bounded below -``cull_margin_m`` are not looked up (m); a pose
     #: further than ``cull_reference_m`` from the last one evaluated looks every triangle up
@@ -321,6 +338,20 @@ class ElasticFoundationContact:
 
         def along(u):                                                    # (n, n_loaded): u_k . v_ki
             return A12 @ (u[:, :, None] * c[:, None, :]).reshape(-1, 12).T
+
+        if self.conservative:
+            # Q_i = sum_k p_k a_k n_k . v_ki (n_k the target's normal field at X c_k):
+            # K = sum_k w_k (n_k . v_ki)(grad phi_k . v_kj) - sum_k p_k a_k v_ki . H_k v_kj
+            points = transform_points(X, centres)
+            normal, hessian = target_normal(self.target, points, derivative=True)
+            weight = self.pressure_derivative(result.depth_m[loaded], np.flatnonzero(loaded)) \
+                * result.triangle_area_m2[loaded]
+            K = (along(normal) * weight) @ along(target_gradient(self.target, points)).T
+            if geometric:
+                V = np.einsum("iab,kb->kia", A[:, :3, :], c)                  # v_ki (k, n, 3)
+                load = result.pressure_pa[loaded] * result.triangle_area_m2[loaded]
+                K -= np.einsum("k,kia,kab,kjb->ij", load, V, hessian, V)
+            return K
 
         force = np.asarray(result.triangle_force_n)[loaded]
         f = force @ X[:3, :3].T

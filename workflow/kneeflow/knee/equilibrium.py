@@ -694,7 +694,8 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                 # (exact wrapped lengths jump by ~1e-5 m where a wrap switches; the contact force
                 # along the casting normal is not exactly the gradient of the contact energy)
                 roundoff = tolerance * max(abs(state.elastic_energy_j), 1.0)
-                rise = max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
+                rise = roundoff if ev.conservative else \
+                    max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
                 lower = ev.scaled_norm(g_new) < ev.scaled_norm(g)
                 if (lower and (decrease <= rise or ev.near(g))) or \
                         (decrease < -roundoff and (ev.conservative or not ev.near(g))):

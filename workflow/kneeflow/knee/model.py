@@ -342,7 +342,8 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
                 other = Layer(target.elastic_modulus, target.poissons_ratio, target_h)
             law = "nonlinear" if (force.elastic_foundation_formulation or "linear") == "nonlinear" else "linear"
             pair_model = ElasticFoundationContact(cast_mesh, target_mesh, layer, other, law=law,
-                                                  grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3))
+                                                  grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3),
+                                                  force_direction=settings.get("force_direction", "casting"))
         elif contact == "fe":
             from .contact_fe import FiniteElementContact  # noqa: PLC0415 (optional, heavier)
             solid = _casting_solid(osim, cast, cast_mesh, folders)
