@@ -811,7 +811,6 @@ class FiniteElementContact:
         grad = target_normal(self.target, transform_points(T, points)) if len(nodes) else np.zeros((0, 3))
         result.work_points_m = points
         result.work_forces_n = (w[nodes, None] * grad) @ T[:3, :3]       # casting frame: R' grad
-        result.extra["work_nodes"] = nodes
         result.extra["energy_j"] = 0.5 * float(pressure @ (self.M @ overlap))
 
     def contact_stiffness(self, result: ContactResult, casting_to_target: np.ndarray, dX_dq: np.ndarray,
@@ -821,9 +820,8 @@ class FiniteElementContact:
         Q_i = sum_m w_m g_m . v_mi: the applied forces of :meth:`_energy_forces` (w = M p, g_m =
         grad phi(X x_m), target frame), v_mi = A_i [x_m; 1] (X = ``casting_to_target``, A =
         ``dX_dq`` (n, 4, 4), x_m the pressure nodes; g: :func:`~kneeflow.knee.contact.target_normal`);
-        dA/dq is neglected. On the active set
-        (``result.extra["active_nodes"]``, p > 0) the polished pressure solves C_AA p_A = (M d)_A,
-        d_m = -phi(X x_m), so dp_A = C_AA^-1 M_A D with D_mj = dd_m/dq_j = -grad phi . v_mj, and
+        dA/dq is neglected. On the active set (``result.extra["active_nodes"]``, p > 0) the
+        polished pressure solves C_AA p_A = (M d)_A, d_m = -phi(X x_m), so dp_A = C_AA^-1 M_A D with D_mj = dd_m/dq_j = -grad phi . v_mj, and
         the material part is the strain energy's Hessian at fixed normals,
 
             K = -(g . V)' M_{:A} C_AA^-1 M_{A:} D   (symmetric, positive semi-definite where g is
@@ -832,8 +830,8 @@ class FiniteElementContact:
 
         (Cholesky of C_AA), plus with ``geometric=True`` (default, the exact derivative) the turn
         of the target's normal along the motion, K_ij -= sum_m w_m v_mi . H_m v_mj (H_m = dg/dx at
-        X x_m). Cost: one
-        Cholesky of C_AA and a few small products (well under one :meth:`evaluate`).
+        X x_m). Cost: one Cholesky of C_AA and a few small products (well under one
+        :meth:`evaluate`).
         """
         from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
@@ -852,14 +850,15 @@ class FiniteElementContact:
         normal, hessian = target_normal(self.target, points, derivative=True)  # (s, 3), (s, 3, 3)
         V = np.einsum("iab,mb->mia", A[:, :3, :], x)                       # v_mi (s, n, 3)
         D = -np.einsum("ma,mia->mi", target_gradient(self.target, points), V)   # (s, n): the gap's own
-        rhs = M_A[:, support].toarray() @ D                               # (M D)_A (|A|, n)
+        coupling = M_A[:, support].toarray()                              # (|A|, s)
+        rhs = coupling @ D                                                # (M D)_A (|A|, n)
         C = self._C[np.ix_(active, active)]
         with _single_threaded_blas():                                     # small dense algebra
             try:
                 dp = cho_solve(cho_factor(C), rhs)
             except LinAlgError:
                 dp = np.linalg.lstsq(C, rhs, rcond=None)[0]
-        K = -np.einsum("ma,mia->mi", normal, V).T @ (M_A[:, support].toarray().T @ dp)
+        K = -np.einsum("ma,mia->mi", normal, V).T @ (coupling.T @ dp)
         if geometric:
             w = (self.M @ pressure)[support]
             K -= np.einsum("m,mia,mab,mjb->ij", w, V, hessian, V)

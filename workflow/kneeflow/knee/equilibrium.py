@@ -169,9 +169,10 @@ class _Evaluator:
         self.muscle_reference_lengths = None
         self.fixed_muscle_forces = None
         self.frozen = settings.path_derivative == "frozen"
-        # every contact's forces are minus its energy's gradient (finite-element contact): the
-        # energy is then the problem's potential (frozen paths, held tensions) and a step that
-        # lowers it is taken even near convergence, where otherwise only the residual decides
+        # every contact's forces are minus its energy's gradient (finite-element contact, elastic
+        # foundation with force_direction "target"): the energy is then the problem's potential
+        # (frozen paths, held tensions) and steps are judged by it alone, also near convergence,
+        # where otherwise a lower residual decides
         self.conservative = all(getattr(pair.model, "conservative", False) for pair in knee.contacts)
         if settings.path_derivative not in ("frozen", "central"):
             raise ValueError(f"path_derivative must be 'frozen' or 'central', got {settings.path_derivative!r}")
@@ -692,7 +693,9 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
                 decrease = state_new.energy_j - state.energy_j
                 # accept an energy decrease, or a lower residual with at most a small energy rise
                 # (exact wrapped lengths jump by ~1e-5 m where a wrap switches; the contact force
-                # along the casting normal is not exactly the gradient of the contact energy)
+                # along the casting normal is not exactly the gradient of the contact energy);
+                # with conservative contacts only round-off (a lower residual with the energy
+                # rising made such a solve cycle between two poses)
                 roundoff = tolerance * max(abs(state.elastic_energy_j), 1.0)
                 rise = roundoff if ev.conservative else \
                     max(settings.residual_energy_rise * max(abs(state.elastic_energy_j), 1.0), roundoff)
