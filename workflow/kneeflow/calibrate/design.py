@@ -184,7 +184,7 @@ def polish(function: Callable[[dict], dict], parameters: list[Parameter], starts
     sqrt(sum_d w_d^2 RMS_d^2)). One descent from each start, the lowest minimum wins (a
     multi-start: a single descent from the search's best point can end in a secondary minimum; on
     the demo the best design points lie in a basin at the bounds, objective 0.56, while a descent
-    from its 4th distinct start reaches 0.49 next to the truth). Each iteration: the Jacobian by
+    from a lower-ranked distinct point reaches 0.49 next to the truth). Each iteration: the Jacobian by
     forward differences of ``POLISH_STEP_SD`` sd per parameter (backwards at an upper bound; a
     failed column holds its parameter), then the steps at damping lambda and 10 lambda
     (Marquardt's diagonal scaling, in units of sd, at most ``POLISH_MAX_STEP_SD`` per parameter,

@@ -35,9 +35,9 @@ from .measured import read_measured_kinematics
 from .parameters import parameter_space
 from .trial import TrialLoads, read_muscle_forces
 
-SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch", "seed",
-                "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd", "contact", "derived_meshes", "posture", "activation",
-                "gravity", "equilibrium", "fe",
+SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch",
+                "seed", "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd",
+                "contact", "derived_meshes", "posture", "activation", "gravity", "equilibrium", "fe",
                 "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
 

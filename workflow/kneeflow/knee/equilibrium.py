@@ -29,7 +29,9 @@ decreases, or stays within round-off while the residual decreases (within 30 tol
 convergence: whenever the residual decreases; elastic-foundation forces along the casting normals
 are not exactly the gradient of the contact energy, and near a solution the energy can rise
 along a good Newton step); where no damped step is accepted, one Levenberg-Marquardt step on the
-residual norm (``residual_fallback``). Muscle tensions from activations are held fixed while
+residual norm (``residual_fallback``). When every contact is conservative (its forces minus its
+energy's gradient: finite-element contact) an energy decrease is taken near convergence too, and a
+lower residual excuses no more than round-off of energy rise. Muscle tensions from activations are held fixed while
 Newton works and re-evaluated at each refreeze and at each converged pose, until the pose's own
 tensions leave it in equilibrium (``max_tension_updates``): the solution is then a property of
 the loads, not of the starting guess. (Held at the starting pose instead, the demo knee's
@@ -171,8 +173,8 @@ class _Evaluator:
         self.frozen = settings.path_derivative == "frozen"
         # every contact's forces are minus its energy's gradient (finite-element contact, elastic
         # foundation with force_direction "target"): the energy is then the problem's potential
-        # (frozen paths, held tensions) and steps are judged by it alone, also near convergence,
-        # where otherwise a lower residual decides
+        # (frozen paths, held tensions), so a step that lowers it is taken also near convergence,
+        # and away from convergence a lower residual excuses an energy rise of round-off only
         self.conservative = all(getattr(pair.model, "conservative", False) for pair in knee.contacts)
         if settings.path_derivative not in ("frozen", "central"):
             raise ValueError(f"path_derivative must be 'frozen' or 'central', got {settings.path_derivative!r}")
