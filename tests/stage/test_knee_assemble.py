@@ -153,3 +153,36 @@ def test_input_errors(tmp_path):
     tib.export(meshes / "tibia.stl")
     with pytest.raises(InputError, match="watertight|closed"):
         assemble_knee(meshes, LANDMARKS, tmp_path / "k.osim")
+
+
+@needs_demo
+def test_conservative_knee_is_a_minimisation_with_muscle_potential(assembled):
+    """With every contact conservative (elastic foundation along the target's normal), the
+    activation-driven muscle tensions follow their lengths in the solve: the residual is the
+    gradient of the potential (strain, contact, int T dl, gravity) by central differences, and at
+    the solution the tensions are those of the solved lengths, with no tension updates."""
+    from kneeflow.knee.equilibrium import EquilibriumSettings, KneeLoads, _Evaluator, solve_equilibrium
+    from kneeflow.knee.model import knee_from_osim
+
+    knee = knee_from_osim(assembled[0] / "knee.osim", contact="ef", contact_settings={"force_direction": "target"})
+    loads = KneeLoads(muscle_activation={m: 0.1 for m in knee.muscles})
+    flexion = np.deg2rad(30.0)
+    state = solve_equilibrium(knee, flexion, None, loads, EquilibriumSettings(max_iterations=300))
+    assert state.converged
+    ev = _Evaluator(knee, flexion, loads, EquilibriumSettings())
+    assert ev.conservative and ev.muscle_potential
+    np.testing.assert_array_equal(state.muscle_force_n, ev.muscle_forces(state.muscle_length_m))
+    assert state.muscle_force_n.max() > 10.0
+    q = state.q + np.r_[0.01, -0.02, 1e-3, -5e-4, 3e-4, 0.02, 0.01, -0.01, 5e-4, -5e-4, 2e-4][:len(state.q)]
+    ev.freeze(state.q)                 # the potential's reference lengths: those at the freeze
+    ev.evaluate(state.q)
+    g, K, _ = ev.evaluate(q)
+    h = 1e-7
+    numeric = np.array([(ev.evaluate(q + h * e)[2].energy_j - ev.evaluate(q - h * e)[2].energy_j) / (2 * h)
+                        for e in np.eye(len(q))])
+    np.testing.assert_allclose(g, numeric, rtol=1e-4, atol=1e-4 * np.abs(g).max())
+    # the muscles' stiffness is in the tangent: central differences of the residual
+    Kq = K()
+    numeric_K = np.stack([(ev.evaluate(q + 1e-6 * e)[0] - ev.evaluate(q - 1e-6 * e)[0]) / 2e-6
+                          for e in np.eye(len(q))], axis=1)
+    assert np.abs(Kq - numeric_K).max() < 0.05 * np.abs(numeric_K).max()

@@ -138,25 +138,25 @@ def test_elastic_foundation_tangent_matches_finite_differences(target, law, laye
 
 @pytest.mark.parametrize("target", ["exact", "grid"])
 def test_conservative_elastic_foundation(target):
-    """``force_direction="target"``: the forces along the target's normal field are minus the
-    stored energy's gradient (exactly on an analytic target, to O(h^2 / R) on a distance grid),
-    the tangent matches central differences and is symmetric."""
+    """``force_direction="target"``: the forces along the target's normal are minus the stored
+    energy's gradient (on an analytic target and on a distance grid, read by its cubic
+    B-spline), the tangent matches central differences and is symmetric."""
     sdf = _ExactSphere(R_EF) if target == "exact" else _sphere_grid()
     model = ElasticFoundationContact(_plane(0.012, 96), sdf, Layer(E_UHMWPE, NU_UHMWPE, H_LAYER),
                                      force_direction="target")
     assert model.conservative
     X0 = _ef_pose(0.2e-3)
-    pivot, length, step = np.array([0.0, 0.0, -R_EF - 5e-3]), 5e-3, 1e-8
+    # a small step: on the grid a triangle lies 4e-9 m from the contact's edge at this pose
+    pivot, length, step = np.array([0.0, 0.0, -R_EF - 5e-3]), 5e-3, 1e-9
     A, K_fd, result = _check(model, X0, pivot=pivot, length=length, step=step)
     K = model.contact_stiffness(result, X0, A)
-    exact = target == "exact"
-    assert _relative(K, K_fd) < (1e-7 if exact else 1e-3)
-    assert _asymmetry(K) < (1e-9 if exact else 5e-4)
+    assert _relative(K, K_fd) < 1e-6
+    assert _asymmetry(K) < 1e-9
     energy = [[model.evaluate(_pose(sign * step * e, X0, pivot, length)).extra["energy_j"] for sign in (1, -1)]
               for e in np.eye(6)]
     gradient = np.array([(plus - minus) / (2 * step) for plus, minus in energy])
     Q, _ = _generalized_force(model, X0, A)
-    assert np.linalg.norm(Q + gradient) < (1e-8 if exact else 1e-3) * np.linalg.norm(Q)
+    assert np.linalg.norm(Q + gradient) < 1e-6 * np.linalg.norm(Q)
     with pytest.raises(ValueError, match="force_direction"):
         ElasticFoundationContact(_plane(0.012, 8), sdf, Layer(E_UHMWPE, NU_UHMWPE, H_LAYER), force_direction="up")
 
@@ -226,10 +226,10 @@ def test_finite_element_tangent_matches_finite_differences(order, target):
     error = _relative(K, K_fd)
     assert error < 1e-6, error
     # the applied forces are minus the strain energy's gradient: the tangent is its Hessian,
-    # symmetric (the finite differences' asymmetry is their own round-off); on a distance grid
-    # they follow its continuous gradient field, a gradient to O(spacing^2 / R)
+    # symmetric (the finite differences' asymmetry is their own round-off), also on a distance
+    # grid (read by its cubic B-spline: value, gradient and Hessian of one function)
     assert abs(_asymmetry(K) - _asymmetry(K_fd)) < 1e-6
-    assert _asymmetry(K) < (1e-6 if target == "exact" else 5e-3)
+    assert _asymmetry(K) < 1e-6
     assert K[2, 2] > 0
     # the material part (normals held) is positive semi-definite; the turn of the sphere's normal
     # (geometric) is not: sliding over a convex target
@@ -242,11 +242,12 @@ def test_finite_element_tangent_matches_finite_differences(order, target):
     np.testing.assert_allclose(model.contact_stiffness(result, X0, A), K, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("order", ["P1", "P2"])
-def test_finite_element_forces_are_minus_the_energy_gradient(order):
+@pytest.mark.parametrize("order, target", [("P1", "exact"), ("P2", "exact"), ("P2", "grid")])
+def test_finite_element_forces_are_minus_the_energy_gradient(order, target):
     """Q = -dE/dq: the generalized force of the applied forces against central differences of
-    the strain energy 1/2 p'Cp over the pose (a rigid motion of the block about a pivot)."""
-    model = _fe_model(order)
+    the strain energy 1/2 p'Cp over the pose (a rigid motion of the block about a pivot), on an
+    analytic target and on a distance grid (its cubic field)."""
+    model = _fe_model(order, target)
     X0 = _fe_pose(60e-6)
     pivot, length, step = np.array([0.0, 0.0, -R_FE - 5e-3]), 2e-3, 1e-8
     A = np.stack([(_pose(step * e, X0, pivot, length) - _pose(-step * e, X0, pivot, length)) / (2 * step)

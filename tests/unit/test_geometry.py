@@ -1,10 +1,12 @@
 """Signed distance grids: exact values near the surface, signed far field, trilinear gradient,
-continuous normal field."""
+continuous normal field; the cubic B-spline field through a grid's nodes."""
 
 import numpy as np
 import trimesh
 
-from kneeflow.geometry import SignedDistanceGrid
+from scipy import ndimage
+
+from kneeflow.geometry import CubicDistanceField, SignedDistanceGrid
 
 
 def _sphere_grid(band_m=2e-3):
@@ -79,6 +81,60 @@ def test_normal_field_is_continuous_and_radial():
         assert close.mean() > 0.97
     projector = np.eye(3) - directions[:, :, None] * directions[:, None, :]
     assert np.median(np.abs(jacobian - projector / 0.02).max(axis=(1, 2))) < 0.3 / 0.02
+
+
+def test_cubic_field_interpolates_the_nodes_and_matches_scipy():
+    """The tricubic B-spline: through the node values, equal to scipy's order-3 spline
+    (map_coordinates, mirror boundaries) between them, and continued by distance outside."""
+    grid = _sphere_grid(band_m=4e-3)
+    field = CubicDistanceField(grid)
+    index = np.array([[5, 7, 9], [20, 21, 22], [12, 30, 25]])
+    nodes = grid.origin_m + grid.spacing_m * index
+    np.testing.assert_allclose(field(nodes), grid.values_m[tuple(index.T)], atol=1e-12)
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-0.022, 0.022, size=(300, 3))
+    reference = ndimage.map_coordinates(grid.values_m, ((points - grid.origin_m) / grid.spacing_m).T,
+                                        order=3, mode="mirror")
+    np.testing.assert_allclose(field(points), reference, atol=1e-12)
+    # near the sphere (R = 20 mm, 1 mm spacing): within the icosphere's faceting of the distance
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = 0.02 + rng.uniform(-1.5e-3, 1.5e-3, 200)
+    np.testing.assert_allclose(field(directions * radii[:, None]), radii - 0.02, atol=3e-5)
+    # outside the grid: the value one cell in from the face plus the distance to it
+    inside = grid.origin_m + grid.spacing_m * np.array([1.0, 10.0, 10.0])
+    outside = inside - np.array([0.05, 0.0, 0.0])
+    assert abs(field(outside[None])[0] - field(inside[None])[0] - 0.05) < 1e-12
+
+
+def test_cubic_field_gradient_and_hessian_are_its_derivatives():
+    """Gradient and Hessian against central differences (continuous everywhere: C2), and the
+    Hessian symmetric and about the sphere's curvature (I - n n') / R."""
+    field = CubicDistanceField(_sphere_grid(band_m=4e-3))
+    rng = np.random.default_rng(4)
+    directions = rng.normal(size=(200, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    points = directions * (0.02 + rng.uniform(-1e-3, 1e-3, 200))[:, None]
+    value, gradient = field(points, gradient=True)
+    normal, hessian = field.normal_field(points, derivative=True)
+    np.testing.assert_array_equal(normal, gradient)
+    assert np.abs(gradient - directions).max() < 0.05
+    h = 1e-7
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = h
+        numeric = (field(points + e) - field(points - e)) / (2 * h)
+        np.testing.assert_allclose(gradient[:, axis], numeric, atol=1e-7)
+        numeric = (field.normal_field(points + e) - field.normal_field(points - e)) / (2 * h)
+        np.testing.assert_allclose(hessian[:, :, axis], numeric, atol=1e-4 * 50)
+    np.testing.assert_allclose(hessian, hessian.transpose(0, 2, 1), atol=1e-12)
+    projector = np.eye(3) - directions[:, :, None] * directions[:, None, :]
+    assert np.median(np.abs(hessian - projector / 0.02).max(axis=(1, 2))) < 0.3 / 0.02
+    # across a cell face the gradient has no jump (the trilinear one does: previous test)
+    grid = field.grid
+    face = grid.origin_m[0] + grid.spacing_m * np.round((0.02 - grid.origin_m[0]) / grid.spacing_m)
+    across = np.array([[face - 1e-9, 0.0013, 0.0007], [face + 1e-9, 0.0013, 0.0007]])
+    assert np.abs(np.diff(field.normal_field(across), axis=0)).max() < 1e-6
 
 
 def test_vtu_tetrahedra_round_trip(tmp_path):

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import trimesh
 
-from .kernels import trilinear_lookup
+from .kernels import tricubic_bspline_lookup, trilinear_lookup
 
 
 def closest_point_on_triangles(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -268,3 +268,48 @@ class SignedDistanceGrid:
                   for g in self._flat_gradients]
         field = np.stack([v for v, _ in looked], axis=1)
         return (field, np.stack([d for _, d in looked], axis=1)) if derivative else field
+
+
+class CubicDistanceField:
+    """The tricubic B-spline (C2) through a :class:`SignedDistanceGrid`'s node values, with exact
+    gradient and Hessian: a distance whose value, gradient (the contact normal) and Hessian (its
+    turn) belong to one function, so that forces along the gradient are exactly minus the
+    gradient of an energy of the distance, and a Newton tangent from the Hessian is exact.
+
+    The spline's coefficients are the node values prefiltered (Unser 1999, IEEE Signal Process
+    Mag 16(6):22; ``scipy.ndimage.spline_filter``, mirror boundaries); it interpolates the node
+    values, errs by O(spacing^4) on a smooth surface (trilinear: spacing^2 / (8 R)) and costs 64
+    coefficient reads per point (:func:`~kneeflow.kernels.tricubic_bspline_lookup`). One cell in
+    from the grid's faces it continues by distance (value only). Same call contract as the grid:
+    ``field(points)``, ``field(points, gradient=True)``, :meth:`normal_field`.
+    """
+
+    def __init__(self, grid: SignedDistanceGrid):
+        from scipy import ndimage
+
+        if min(grid.shape) < 4:
+            raise ValueError(f"a cubic distance field needs at least 4 nodes per axis, the grid has {grid.shape}")
+        self.grid = grid
+        self.spacing_m = float(grid.spacing_m)
+        self.origin_m = np.asarray(grid.origin_m, dtype=float)
+        self.shape = tuple(grid.shape)
+        coefficients = ndimage.spline_filter(np.asarray(grid.values_m, dtype=float), order=3, mode="mirror")
+        self._coefficients = np.ascontiguousarray(coefficients).reshape(-1)
+        self._shape_array = np.asarray(self.shape, dtype=np.int64)
+
+    def _lookup(self, points: np.ndarray, derivatives: int):
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
+        return tricubic_bspline_lookup(self._coefficients, self._shape_array, self.origin_m, self.spacing_m,
+                                       points, derivatives)
+
+    def __call__(self, points: np.ndarray, gradient: bool = False):
+        """Signed distance (m) at points (..., 3); with ``gradient`` also d/dx (..., 3)."""
+        shape = np.shape(points)
+        value, grad, _ = self._lookup(points, 1 if gradient else 0)
+        value = value.reshape(shape[:-1])
+        return (value, grad.reshape(shape)) if gradient else value
+
+    def normal_field(self, points: np.ndarray, derivative: bool = False):
+        """The gradient (n, 3) at points (n, 3) and with ``derivative`` the Hessian (n, 3, 3)."""
+        _, grad, hess = self._lookup(points, 2 if derivative else 1)
+        return (grad, hess) if derivative else grad

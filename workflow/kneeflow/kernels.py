@@ -81,6 +81,93 @@ def trilinear_lookup(values: np.ndarray, shape: np.ndarray, origin: np.ndarray, 
 
 
 @njit(**_JIT)
+def _cubic_bspline_weights(t: float, w: np.ndarray, dw: np.ndarray, ddw: np.ndarray) -> None:
+    """The uniform cubic B-spline's four weights at fraction ``t`` in [0, 1] of a cell (nodes
+    i-1 .. i+2) and their first and second derivatives in t (de Boor 1978, *A Practical Guide to
+    Splines*, ch. IX)."""
+    s = 1.0 - t
+    w[0] = s * s * s / 6.0
+    w[1] = (3.0 * t * t * t - 6.0 * t * t + 4.0) / 6.0
+    w[2] = (-3.0 * t * t * t + 3.0 * t * t + 3.0 * t + 1.0) / 6.0
+    w[3] = t * t * t / 6.0
+    dw[0] = -0.5 * s * s
+    dw[1] = 0.5 * (3.0 * t * t - 4.0 * t)
+    dw[2] = 0.5 * (-3.0 * t * t + 2.0 * t + 1.0)
+    dw[3] = 0.5 * t * t
+    ddw[0] = s
+    ddw[1] = 3.0 * t - 2.0
+    ddw[2] = 1.0 - 3.0 * t
+    ddw[3] = t
+
+
+@njit(**_JIT)
+def tricubic_bspline_lookup(coefficients: np.ndarray, shape: np.ndarray, origin: np.ndarray, spacing: float,
+                            points: np.ndarray, derivatives: int):
+    """A tricubic B-spline (C2) at ``points`` (n, 3): ``coefficients`` (flat, C order of ``shape``,
+    node (i, j, k) at ``origin + spacing (i, j, k)``) are the spline's (e.g. from
+    ``scipy.ndimage.spline_filter(values, 3)``, so that it interpolates the node values). A point
+    is clamped to the region whose 4 x 4 x 4 stencil lies inside the grid (one cell in from each
+    face) and gets the clamped value plus its distance to that region (the field stays
+    continuous; the derivatives there are those at the clamped point). Returns the values (n,),
+    with ``derivatives`` >= 1 the gradient (n, 3) and with 2 the Hessian (n, 3, 3) (else empty)."""
+    n = points.shape[0]
+    out = np.empty(n)
+    grad = np.zeros((n if derivatives >= 1 else 0, 3))
+    hess = np.zeros((n if derivatives >= 2 else 0, 3, 3))
+    inv = 1.0 / spacing
+    ny, nz = shape[1], shape[2]
+    w = np.empty((3, 4))
+    dw = np.empty((3, 4))
+    ddw = np.empty((3, 4))
+    i0 = np.empty(3, dtype=np.int64)
+    for p in range(n):
+        outside = 0.0
+        for a in range(3):
+            u = (points[p, a] - origin[a]) * inv
+            high = float(shape[a] - 2)
+            c = min(max(u, 1.0), high)
+            outside += (u - c) * (u - c)
+            k = min(int(c), shape[a] - 3)
+            i0[a] = k - 1
+            _cubic_bspline_weights(c - k, w[a], dw[a], ddw[a])
+        value = 0.0
+        gx = gy = gz = 0.0
+        hxx = hxy = hxz = hyy = hyz = hzz = 0.0
+        for a in range(4):
+            for b in range(4):
+                row = ((i0[0] + a) * ny + (i0[1] + b)) * nz + i0[2]
+                s0 = s1 = s2 = 0.0
+                for c3 in range(4):
+                    coefficient = coefficients[row + c3]
+                    s0 += w[2, c3] * coefficient
+                    s1 += dw[2, c3] * coefficient
+                    s2 += ddw[2, c3] * coefficient
+                wa, wb = w[0, a], w[1, b]
+                value += wa * wb * s0
+                if derivatives >= 1:
+                    gx += dw[0, a] * wb * s0
+                    gy += wa * dw[1, b] * s0
+                    gz += wa * wb * s1
+                if derivatives >= 2:
+                    hxx += ddw[0, a] * wb * s0
+                    hyy += wa * ddw[1, b] * s0
+                    hzz += wa * wb * s2
+                    hxy += dw[0, a] * dw[1, b] * s0
+                    hxz += dw[0, a] * wb * s1
+                    hyz += wa * dw[1, b] * s1
+        out[p] = value + np.sqrt(outside) * spacing
+        if derivatives >= 1:
+            grad[p, 0], grad[p, 1], grad[p, 2] = gx * inv, gy * inv, gz * inv
+        if derivatives >= 2:
+            i2 = inv * inv
+            hess[p, 0, 0], hess[p, 1, 1], hess[p, 2, 2] = hxx * i2, hyy * i2, hzz * i2
+            hess[p, 0, 1] = hess[p, 1, 0] = hxy * i2
+            hess[p, 0, 2] = hess[p, 2, 0] = hxz * i2
+            hess[p, 1, 2] = hess[p, 2, 1] = hyz * i2
+    return out, grad, hess
+
+
+@njit(**_JIT)
 def _eberly_factors(a2, b2, c2, wa, wb, wc, three, t):
     """Eberly's Newton iteration from ``t`` on f(t) = prod_i (t + a_i^2)^2 - sum_i w_i
     prod_{j != i} (t + a_j^2)^2 (a_i^2 = a2, b2, c2; w_i = a_i^2 u_i^2; two axes unless
@@ -449,6 +536,7 @@ def warm_up() -> None:
     first evaluation of a timed run does not pay for it."""
     one = np.ones((1, 3))
     trilinear_lookup(np.zeros(8), np.array([2, 2, 2], dtype=np.int64), np.zeros(3), 1.0, np.zeros((1, 3)), True)
+    tricubic_bspline_lookup(np.zeros(64), np.array([4, 4, 4], dtype=np.int64), np.zeros(3), 1.0, np.ones((1, 3)), 2)
     ellipsoid_closest_points(one, one, one * 2.0, np.array([-1], dtype=np.int64), np.zeros((1, 3)), 2e-13)
     ellipsoid_tangent_points(one * 2.0, one, one, one, np.ones(1), one / np.sqrt(3.0), 1e-8)
     ellipsoid_fan_direction(one * 2.0, -one, one, one, 4, 2e-13)

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from ..geometry import SignedDistanceGrid
+from ..geometry import CubicDistanceField, SignedDistanceGrid
 
 
 def confined_compression_modulus(youngs_modulus_pa: float, poisson_ratio: float) -> float:
@@ -138,9 +138,10 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def target_gradient(target, points: np.ndarray, step_m: float = 1e-6) -> np.ndarray:
     """grad phi (n, 3) of a target signed distance at points (n, 3): a :class:`SignedDistanceGrid`'s
-    own (the derivative of its trilinear field), else central differences of ``target(points)``."""
+    or :class:`CubicDistanceField`'s own (the derivative of its trilinear or cubic field), else
+    central differences of ``target(points)``."""
     points = np.asarray(points, float)
-    if isinstance(target, SignedDistanceGrid):
+    if isinstance(target, (SignedDistanceGrid, CubicDistanceField)):
         return target(points, gradient=True)[1]
     offsets = step_m * np.vstack([np.eye(3), -np.eye(3)])                     # (6, 3)
     values = np.asarray(target((points[None] + offsets[:, None]).reshape(-1, 3)), float).reshape(6, -1)
@@ -149,11 +150,12 @@ def target_gradient(target, points: np.ndarray, step_m: float = 1e-6) -> np.ndar
 
 def target_normal(target, points: np.ndarray, derivative: bool = False, step_m: float = 1e-6):
     """The direction field (n, 3) along which a rigid target pushes at points (n, 3): grad phi,
-    continuous (a :class:`SignedDistanceGrid`'s :meth:`~SignedDistanceGrid.normal_field`, else
-    :func:`target_gradient`), and with ``derivative`` its Jacobian (n, 3, 3), [a, b] = d g_a / d x_b
-    (the grid's own, else central differences over ``step_m``)."""
+    continuous (a :class:`SignedDistanceGrid`'s :meth:`~SignedDistanceGrid.normal_field`, a
+    :class:`CubicDistanceField`'s exact gradient, else :func:`target_gradient`), and with
+    ``derivative`` its Jacobian (n, 3, 3), [a, b] = d g_a / d x_b (the field's own, else central
+    differences over ``step_m``)."""
     points = np.asarray(points, float)
-    if isinstance(target, SignedDistanceGrid):
+    if isinstance(target, (SignedDistanceGrid, CubicDistanceField)):
         return target.normal_field(points, derivative)
     field = target_gradient(target, points)
     if not derivative:
@@ -181,10 +183,13 @@ class ElasticFoundationContact:
     thickness where each casting triangle meets it).
 
     ``force_direction``: ``"casting"`` (default, OpenSim-JAM's: each loaded triangle pushed along
-    its own inward normal) or ``"target"``: along the target's continuous normal field
-    (:func:`target_normal`), the forces then minus the gradient of the stored energy (to
-    O(spacing^2 / R) on a distance grid): ``conservative``, so an equilibrium solve may follow
-    the energy to convergence.
+    its own inward normal) or ``"target"``: along the target's normal, the gradient of its signed
+    distance, the forces then minus the gradient of the stored energy: ``conservative``, so an
+    equilibrium solve may follow the energy to convergence. A distance grid is then read through
+    its cubic B-spline (:class:`~kneeflow.geometry.CubicDistanceField`), whose depth, normal and
+    normal's turn belong to one C2 function (the energy's gradient exactly), and every triangle
+    is looked up at every pose (the trilinear field's bound that skips distant ones does not hold
+    for the spline).
     """
 
     def __init__(self, casting: trimesh.Trimesh, target: trimesh.Trimesh | SignedDistanceGrid,
@@ -205,6 +210,8 @@ class ElasticFoundationContact:
         # ``target(points) -> distances`` (a SignedDistanceGrid, or an analytic one in tests)
         self.target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m) \
             if isinstance(target, trimesh.Trimesh) else target
+        if self.conservative and isinstance(self.target, SignedDistanceGrid):
+            self.target = CubicDistanceField(self.target)
         self.layers = [casting_layer] + ([target_layer] if target_layer is not None else [])
         n = len(self.centres_m)
         for layer in self.layers:
@@ -258,10 +265,9 @@ class ElasticFoundationContact:
         """Contact at the pose ``casting_to_target`` (4x4, casting-frame points -> target frame).
 
         Each loaded triangle is pushed along its own inward normal (-n, fixed in the casting body,
-        as OpenSim-JAM's ``Smith2018ArticularContactForce``): the reported triangle forces. The
-        trilinear distance field's own gradient would make the force exactly conservative but
-        jumps across grid cells; with ``force_direction="target"`` the applied forces
-        (``work_forces_n``) follow the field's continuous normal instead (:func:`target_normal`).
+        as OpenSim-JAM's ``Smith2018ArticularContactForce``): the reported triangle forces. With
+        ``force_direction="target"`` the applied forces (``work_forces_n``) follow the target's
+        normal (:func:`target_normal`) instead.
         """
         X = np.asarray(casting_to_target, float)
         depth_m = self._depth_bound(X)
@@ -295,10 +301,11 @@ class ElasticFoundationContact:
         at most s = |dR c_mean + dt| + ||dR||_2 r_max, and the trilinear distance field changes by
         at most sqrt(3) s (each partial derivative is a mean of the samples' differences along its
         axis, each at most one spacing). Triangles far out of contact are then skipped until
-        their bound says they may touch; those in contact are always looked up exactly."""
+        their bound says they may touch; those in contact are always looked up exactly. Only for
+        a grid read trilinearly: on any other target every triangle is looked up."""
         n = len(self.centres_m)
         reference = getattr(self, "_reference", None)
-        if reference is None:
+        if reference is None or not isinstance(self.target, SignedDistanceGrid):
             return np.full(n, np.inf)
         if not hasattr(self, "_centre_m"):
             self._centre_m = self.centres_m.mean(axis=0)

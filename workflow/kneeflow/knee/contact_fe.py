@@ -73,7 +73,7 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 
-from ..geometry import SignedDistanceGrid
+from ..geometry import CubicDistanceField, SignedDistanceGrid
 from .contact import ContactResult, target_gradient, target_normal, transform_points
 
 __all__ = ["FiniteElementContact", "tetrahedralize", "resurface", "hertz_sphere"]
@@ -397,6 +397,13 @@ class FiniteElementContact:
         attribute) overrides OSQP's settings (default: rho 0.1 on the QP scaled to diag 0.1, no
         adaptive rho, no OSQP polishing). BLAS runs single-threaded inside a pose (small dense
         algebra; threads only contend).
+    distance_interpolation : how a grid target's distance is read between its nodes: "cubic"
+        (default, :class:`~kneeflow.geometry.CubicDistanceField`: C2, so the overlap, the force
+        direction and the tangent's turn of the normal are one function's value, gradient and
+        Hessian, and the forces are exactly minus the strain energy's gradient) or "trilinear"
+        (the grid's own lookup, with the normals of its continuous gradient field: the forces
+        then differ from the energy's gradient by O(spacing^2 / R), which measured 1-3 N of
+        generalized force at 1.1 kN of contact, and left an equilibrium solve's residual there).
 
     Attributes: ``points_m``, ``elements`` (the tetrahedral mesh: vertices, (k, 4) vertex
     indices); ``surface_points_m`` and ``triangles`` (the reporting triangles, indices into
@@ -414,9 +421,11 @@ class FiniteElementContact:
                  fixed_angle_deg: float = 30.0, candidate_angle_deg: float = 60.0,
                  grid_spacing_m: float = 0.5e-3, margin_m: float = 0.2e-3,
                  resurface_mode: str | bool = "auto", resurface_spacing_m: float | None = None,
-                 qp_tolerance: float = 1e-4):
+                 qp_tolerance: float = 1e-4, distance_interpolation: str = "cubic"):
         if order not in ("P1", "P2"):
             raise ValueError(f"order must be 'P1' or 'P2', got {order!r}")
+        if distance_interpolation not in ("cubic", "trilinear"):
+            raise ValueError(f"distance_interpolation must be 'cubic' or 'trilinear', got {distance_interpolation!r}")
         if not (youngs_modulus_pa > 0 and 0.0 <= poisson_ratio < 0.5):
             raise ValueError(f"need E > 0 and 0 <= nu < 0.5, got E = {youngs_modulus_pa}, nu = {poisson_ratio}")
         if not isinstance(solid, trimesh.Trimesh) or not solid.is_watertight:
@@ -446,6 +455,8 @@ class FiniteElementContact:
             t0 = time.perf_counter()
             target = SignedDistanceGrid.cached(target, spacing_m=grid_spacing_m)
             self.timings_s["target_grid"] = time.perf_counter() - t0
+        if isinstance(target, SignedDistanceGrid) and distance_interpolation == "cubic":
+            target = CubicDistanceField(target)
         if not callable(target):
             raise ValueError("target must be a trimesh, a SignedDistanceGrid or a callable signed distance")
         self.target = target
@@ -799,9 +810,10 @@ class FiniteElementContact:
         by the envelope theorem, dE/dd = M p =: w. With dd_m = -grad phi(T x_m) . d(T x_m), minus
         the gradient of E over the pose is the work of the point forces w_m grad phi(T x_m) at the
         nodes x_m: along the rigid target's normal, as frictionless contact against a rigid body.
-        (A distance grid's continuous gradient field, :func:`~kneeflow.knee.contact.target_normal`,
-        stands for grad phi: the trilinear field's own gradient jumps across its cells' faces; the
-        forces are then the energy's gradient to O(spacing^2 / R).) The forces along the casting's
+        (On a grid read trilinearly its continuous gradient field,
+        :func:`~kneeflow.knee.contact.target_normal`, stands for grad phi, whose own jumps across
+        the cells' faces, and the forces are the energy's gradient to O(spacing^2 / R); on the
+        default cubic field they are exactly.) The forces along the casting's
         own normals (the triangle forces, reported) are not a gradient where the two surfaces'
         normals differ, and an equilibrium solve guided by the energy then stalls (the demo insert
         near 58 deg of flexion, its internal rotation flipping by 2 deg between frames)."""

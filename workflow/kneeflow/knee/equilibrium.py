@@ -36,7 +36,12 @@ Newton works and re-evaluated at each refreeze and at each converged pose, until
 tensions leave it in equilibrium (``max_tension_updates``): the solution is then a property of
 the loads, not of the starting guess. (Held at the starting pose instead, the demo knee's
 knee-extension frames depended on the warm start's extrapolation error by up to 0.8 mm AP and
-0.8 deg IE, alternating from frame to frame.) Convergence: every generalized force below
+0.8 deg IE, alternating from frame to frame.) When every contact is conservative the tensions
+instead follow their lengths within the solve (``muscle_potential``: rigid-tendon tension T(l) at
+fixed activation, potential int T dl from the lengths at the last freeze, tangent dT/dl), so that
+the whole problem is the minimisation of one potential; the held-tension fixed point cycled
+there between two poses where a soft mode makes the pose sensitive to the tensions (the demo FE
+knee's internal rotation near 75 deg of flexion). Convergence: every generalized force below
 ``force_tol_n`` (N, translations) and ``moment_tol_nm`` (N m, rotations).
 """
 
@@ -130,6 +135,7 @@ class EquilibriumSettings:
     geometric_stiffness: bool = True        # add sum T d2L/dq2 of the paths to the tangent
     hessian_reuse_rad: float = np.deg2rad(3.0)  # reuse the paths' d2L/dq2 over this much flexion
     max_tension_updates: int = 20           # re-evaluations of activation-driven muscle tensions at converged poses
+    muscle_potential: bool = True           # with conservative contacts: tensions follow length in the solve
     _retried: bool = False                  # internal: the toggled retry is running
 
 
@@ -176,6 +182,10 @@ class _Evaluator:
         # (frozen paths, held tensions), so a step that lowers it is taken also near convergence,
         # and away from convergence a lower residual excuses an energy rise of round-off only
         self.conservative = all(getattr(pair.model, "conservative", False) for pair in knee.contacts)
+        # and then activation-driven muscle tensions follow their length within the solve (the
+        # potential int T dl, tangent dT/dl): no tension updates, whose fixed point cycles where a
+        # soft mode (the demo FE knee's IE near 75 deg) makes the pose sensitive to the tensions
+        self.muscle_potential = self.conservative and settings.muscle_potential
         if settings.path_derivative not in ("frozen", "central"):
             raise ValueError(f"path_derivative must be 'frozen' or 'central', got {settings.path_derivative!r}")
         if self.frozen and not (knee.fast_ligaments.freezable(names) and knee.fast_muscles.freezable(names)):
@@ -225,6 +235,8 @@ class _Evaluator:
         self.freeze_q = q.copy()
         self.inherited = False
         self.path_updates += 1
+        if self.muscle_potential:
+            self.muscle_reference_lengths = None   # the potential's reference: this pose's lengths
 
     def fresh(self, q: np.ndarray) -> bool:
         return not self.frozen or (not self.inherited and self.freeze_q is not None
@@ -287,18 +299,34 @@ class _Evaluator:
                 + np.einsum("p,pij->ij", Fm[knee.fast_muscles.poly], H_mus))
 
     def muscle_forces(self, lengths: np.ndarray) -> np.ndarray:
+        """Muscle tensions (N) at muscle-tendon lengths (..., n_muscles) (m): activation-driven
+        (rigid tendon, :meth:`~kneeflow.ms.muscle_model.RigidTendonMuscles.force_coefficients`),
+        or the loads' prescribed tensions."""
         knee, loads = self.knee, self.loads
+        lengths = np.asarray(lengths, float)
         if not knee.muscles:
-            return np.zeros(0)
+            return np.zeros(lengths.shape)
         act = np.array([loads.muscle_activation.get(m, 0.0) for m in knee.muscles])
-        force = np.zeros(len(knee.muscles))
+        rows = lengths.reshape(-1, len(knee.muscles))
+        force = np.zeros(rows.shape)
         if knee.muscle_model is not None and (act > 0).any():
-            gain, passive = knee.muscle_model.force_coefficients(lengths[None, :])
-            force = act * gain[0] + passive[0] * (act > 0)
+            gain, passive = knee.muscle_model.force_coefficients(rows)
+            force = act * gain + passive * (act > 0)
         for j, m in enumerate(knee.muscles):
             if m in loads.muscle_tension_n:
-                force[j] = float(loads.muscle_tension_n[m])
-        return force
+                force[:, j] = float(loads.muscle_tension_n[m])
+        return force.reshape(lengths.shape)
+
+    def muscle_work(self, lengths: np.ndarray) -> float:
+        """sum_m int_{L0_m}^{L_m} T_m(l) dl (J): the muscles' potential with tensions that follow
+        their length (L0: ``muscle_reference_lengths``), by 5-point Gauss-Legendre quadrature
+        (exact for a polynomial of degree 9; the solve's lengths stay within about a millimetre of
+        the reference, reset at each freeze)."""
+        nodes, weights = np.polynomial.legendre.leggauss(5)
+        start = self.muscle_reference_lengths
+        half = 0.5 * (np.asarray(lengths, float) - start)
+        samples = start + half * (1.0 + nodes[:, None])                  # (5, n_muscles)
+        return float(((weights @ self.muscle_forces(samples)) * half).sum())
 
     def evaluate(self, q: np.ndarray, tangent: bool = True):
         """Residual g (11,), tangent (a :class:`_Tangent`: K (11, 11) when called, computed then;
@@ -328,14 +356,20 @@ class _Evaluator:
                                               knee.strands.transition_strain).sum())
         if self.muscle_reference_lengths is None:
             self.muscle_reference_lengths = Lm[0].copy()
-        # muscle work relative to the solve's start (a constant offset would swamp the tolerance)
-        energy = strain_energy + float(Fm @ (Lm[0] - self.muscle_reference_lengths))
+        # muscle work relative to a reference pose (a constant offset would swamp the tolerance):
+        # of tensions held fixed, or with the potential, of tensions that follow the length
+        energy = strain_energy + (self.muscle_work(Lm[0]) if self.muscle_potential else
+                                  float(Fm @ (Lm[0] - self.muscle_reference_lengths)))
         elastic_energy = strain_energy
         K = _Tangent() if tangent else None
         if tangent:
             dF = ligament_force_derivative(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                            knee.strands.transition_strain)
             K.add(lambda: (dL * dF) @ dL.T)
+            if self.muscle_potential and len(Lm[0]):
+                delta = 1e-6                                               # m: dT/dl, central
+                dFm = (self.muscle_forces(Lm[0] + delta) - self.muscle_forces(Lm[0] - delta)) / (2 * delta)
+                K.add(lambda: (dLm * dFm) @ dLm.T)
             if self.settings.geometric_stiffness:
                 K.add(self._geometric_stiffness(q, F, Fm))
         # contact: generalized force from the triangle forces at q, tangent from the perturbed poses
@@ -621,7 +655,8 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
     # fixed tensions, the energy is its merit function), first those at the starting pose, then
     # re-evaluated at each converged pose until the pose's own tensions leave it in equilibrium
     # (a fixed point: the solution then does not depend on the starting guess)
-    ev.fixed_muscle_forces = state.muscle_force_n.copy()
+    if not ev.muscle_potential:
+        ev.fixed_muscle_forces = state.muscle_force_n.copy()
     tension_updates = 0
     mu, nu = 1e-4, 2.0
     tolerance = settings.energy_tolerance if settings.energy_tolerance is not None else (1e-9 if ev.frozen else 1e-3)
@@ -632,7 +667,7 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         """At a converged pose: are the held muscle tensions those of this pose? If not (and
         updates are left), hold this pose's tensions and evaluate again."""
         nonlocal g, K, state, tension_updates
-        if tension_updates >= settings.max_tension_updates:
+        if ev.muscle_potential or tension_updates >= settings.max_tension_updates:
             return True
         current = ev.muscle_forces(state.muscle_length_m)
         if np.array_equal(current, ev.fixed_muscle_forces):
@@ -647,10 +682,11 @@ def solve_equilibrium(knee: KneeModel, flexion_rad: float, q0: np.ndarray | None
         inherited, before, offset = ev.inherited, g.copy(), ev.defect
         ev.freeze(q)
         ev.defect = None                 # the paths are exact at q now
-        if settings.max_tension_updates:
+        held = settings.max_tension_updates and not ev.muscle_potential
+        if held:
             ev.fixed_muscle_forces = None    # and the tensions those of q (held from here on)
         g, K, state = ev.evaluate(q)
-        if settings.max_tension_updates:
+        if held:
             ev.fixed_muscle_forces = state.muscle_force_n.copy()
         if inherited and ev.observed_defect is None:
             ev.observed_defect = g - (before - (offset if offset is not None else 0.0))
