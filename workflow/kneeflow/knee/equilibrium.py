@@ -110,6 +110,10 @@ class GSLoad:
         return self.constant - self.stiffness * (value - self.target)
 
 
+#: 5-point Gauss-Legendre nodes and weights on [-1, 1] (the muscles' potential)
+_GAUSS_LEGENDRE_5 = np.polynomial.legendre.leggauss(5)
+
+
 @dataclass
 class EquilibriumSettings:
     max_iterations: int = 60
@@ -317,16 +321,20 @@ class _Evaluator:
                 force[:, j] = float(loads.muscle_tension_n[m])
         return force.reshape(lengths.shape)
 
-    def muscle_work(self, lengths: np.ndarray) -> float:
-        """sum_m int_{L0_m}^{L_m} T_m(l) dl (J): the muscles' potential with tensions that follow
-        their length (L0: ``muscle_reference_lengths``), by 5-point Gauss-Legendre quadrature
+    def muscle_potential_terms(self, lengths: np.ndarray, delta_m: float = 1e-6) -> tuple[float, np.ndarray]:
+        """The muscles' potential with tensions that follow their length, sum_m int_{L0_m}^{L_m}
+        T_m(l) dl (J; L0: ``muscle_reference_lengths``), by 5-point Gauss-Legendre quadrature
         (exact for a polynomial of degree 9; the solve's lengths stay within about a millimetre of
-        the reference, reset at each freeze)."""
-        nodes, weights = np.polynomial.legendre.leggauss(5)
+        the reference, reset at each freeze), and the stiffnesses dT/dl (N/m, central differences
+        over ``delta_m``): one evaluation of the muscle curves for both."""
+        nodes, weights = _GAUSS_LEGENDRE_5
+        lengths = np.asarray(lengths, float)
         start = self.muscle_reference_lengths
-        half = 0.5 * (np.asarray(lengths, float) - start)
-        samples = start + half * (1.0 + nodes[:, None])                  # (5, n_muscles)
-        return float(((weights @ self.muscle_forces(samples)) * half).sum())
+        half = 0.5 * (lengths - start)
+        samples = np.vstack([start + half * (1.0 + nodes[:, None]), lengths + delta_m, lengths - delta_m])
+        tension = self.muscle_forces(samples)                              # (7, n_muscles)
+        work = float(((weights @ tension[:5]) * half).sum())
+        return work, (tension[5] - tension[6]) / (2 * delta_m)
 
     def evaluate(self, q: np.ndarray, tangent: bool = True):
         """Residual g (11,), tangent (a :class:`_Tangent`: K (11, 11) when called, computed then;
@@ -358,17 +366,18 @@ class _Evaluator:
             self.muscle_reference_lengths = Lm[0].copy()
         # muscle work relative to a reference pose (a constant offset would swamp the tolerance):
         # of tensions held fixed, or with the potential, of tensions that follow the length
-        energy = strain_energy + (self.muscle_work(Lm[0]) if self.muscle_potential else
-                                  float(Fm @ (Lm[0] - self.muscle_reference_lengths)))
+        if self.muscle_potential:
+            muscle_work, dFm = self.muscle_potential_terms(Lm[0])
+        else:
+            muscle_work, dFm = float(Fm @ (Lm[0] - self.muscle_reference_lengths)), None
+        energy = strain_energy + muscle_work
         elastic_energy = strain_energy
         K = _Tangent() if tangent else None
         if tangent:
             dF = ligament_force_derivative(L[0], knee.strands.slack_length_m, knee.strands.stiffness_n,
                                            knee.strands.transition_strain)
             K.add(lambda: (dL * dF) @ dL.T)
-            if self.muscle_potential and len(Lm[0]):
-                delta = 1e-6                                               # m: dT/dl, central
-                dFm = (self.muscle_forces(Lm[0] + delta) - self.muscle_forces(Lm[0] - delta)) / (2 * delta)
+            if dFm is not None and len(dFm):
                 K.add(lambda: (dLm * dFm) @ dLm.T)
             if self.settings.geometric_stiffness:
                 K.add(self._geometric_stiffness(q, F, Fm))
