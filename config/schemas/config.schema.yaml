@@ -118,6 +118,13 @@ properties:
           mesh_size_m: {type: number, exclusiveMinimum: 0, maximum: 0.02}
           contact_mesh_size_m: {type: number, exclusiveMinimum: 0, maximum: 0.02}
           order: {enum: [P1, P2]}
+      ef:
+        type: object
+        additionalProperties: false
+        description: "elastic-foundation contact settings: force_direction casting (OpenSim-JAM's, default) or target (along the target's normal, conservative), grid_spacing_m"
+        properties:
+          force_direction: {enum: [casting, target]}
+          grid_spacing_m: {type: number, exclusiveMinimum: 0, maximum: 0.005}
       derived_meshes:
         type: object
         additionalProperties:
@@ -158,6 +165,12 @@ properties:
           - {enum: [ef, fe]}
           - {type: object, additionalProperties: {enum: [ef, fe, none]}}
       fe: {type: object}
+      ef:
+        type: object
+        additionalProperties: false
+        properties:
+          force_direction: {enum: [casting, target]}
+          grid_spacing_m: {type: number, exclusiveMinimum: 0, maximum: 0.005}
       equilibrium: {type: object}
       max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1}
       workers: {type: integer, minimum: 1}

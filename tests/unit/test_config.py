@@ -45,6 +45,23 @@ def test_unknown_config_key_is_rejected(repo, schemas):
         validate_config(config, schemas / "config.schema.yaml")
 
 
+
+def test_elastic_foundation_settings_reach_the_knee_spec(repo, schemas):
+    """``calibration.ef`` (and ``prediction.ef``): the force direction is checked by the schema
+    and carried to the knee build (a spec, so that worker processes build the same knee)."""
+    from kneeflow.knee.spec import knee_spec_from_config
+
+    config = _default_config(repo)
+    config["calibration"]["ef"] = {"force_direction": "target"}
+    config["prediction"]["ef"] = {"force_direction": "casting", "grid_spacing_m": 0.25e-3}
+    validate_config(config, schemas / "config.schema.yaml")
+    spec = knee_spec_from_config("knee.osim", config["calibration"])
+    assert dict(spec.ef_settings) == {"force_direction": "target"}
+    assert knee_spec_from_config("knee.osim", {}).ef_settings == ()
+    config["calibration"]["ef"] = {"force_direction": "femur"}
+    with pytest.raises(InputError, match=r"calibration\.ef\.force_direction"):
+        validate_config(config, schemas / "config.schema.yaml")
+
 def _write_table(tmp_path, rows):
     header = "subject_id\tside\tmass_kg\theight_m\timage\n"
     path = tmp_path / "subjects.tsv"

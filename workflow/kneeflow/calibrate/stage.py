@@ -37,7 +37,7 @@ from .trial import TrialLoads, read_muscle_forces
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch",
                 "seed", "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd",
-                "contact", "derived_meshes", "posture", "activation", "gravity", "equilibrium", "fe",
+                "contact", "derived_meshes", "posture", "activation", "gravity", "equilibrium", "fe", "ef",
                 "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
 

@@ -17,13 +17,15 @@ class KneeSpec:
     geometry_dir: str | None = None
     derived_meshes: tuple = ()            # ((mesh file, offset_of, offset_m), ...)
     fe_settings: tuple = ()               # ((key, value), ...)
+    ef_settings: tuple = ()               # ((key, value), ...): elastic-foundation pairs
 
     def build(self):
         from .model import knee_from_osim
         derived = {m: {"offset_of": src, "offset_m": t} for m, src, t in self.derived_meshes}
         contact = dict(self.contact) if isinstance(self.contact, tuple) else self.contact
         return knee_from_osim(self.path, contact=contact, geometry_dir=self.geometry_dir,
-                              derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None)
+                              derived_meshes=derived or None, fe_settings=dict(self.fe_settings) or None,
+                              contact_settings=dict(self.ef_settings) or None)
 
 
 _KNEES: dict = {}
@@ -42,10 +44,11 @@ def clear_knee_cache() -> None:
 
 
 def knee_spec_from_config(knee_path, section: dict, geometry_dir=None) -> KneeSpec:
-    """A spec from a config section: ``contact`` (one model or per pair), ``fe`` settings,
-    ``derived_meshes`` ({mesh file: {offset_of, offset_m}})."""
+    """A spec from a config section: ``contact`` (one model or per pair), ``fe`` and ``ef``
+    settings, ``derived_meshes`` ({mesh file: {offset_of, offset_m}})."""
     derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
     contact = section.get("contact", "ef")
     contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
     fe = tuple(sorted((section.get("fe") or {}).items()))
-    return KneeSpec(str(Path(knee_path)), contact, str(geometry_dir) if geometry_dir else None, derived, fe)
+    ef = tuple(sorted((section.get("ef") or {}).items()))
+    return KneeSpec(str(Path(knee_path)), contact, str(geometry_dir) if geometry_dir else None, derived, fe, ef)

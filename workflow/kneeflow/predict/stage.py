@@ -37,7 +37,7 @@ from .trial import (Targets, TrialLoads, distal_inertia_from_model, loads_with_i
 log = logging.getLogger("kneeflow.predict")
 
 SECTION_KEYS = {"time_step_s", "tuning_points", "seed", "quadriceps_limits_n", "rotation_limits_nm",
-                "quadriceps_gain_bounds", "rotation_gain_bounds", "activation", "contact", "fe", "equilibrium",
+                "quadriceps_gain_bounds", "rotation_gain_bounds", "activation", "contact", "fe", "ef", "equilibrium",
                 "damping_nm_s", "workers", "max_failed_fraction", "inertia_kgm2",
                 "min_flexion_deg", "quadriceps_floor_n", "target_lowpass_hz", "feed_forward",
                 "max_tracking_error_deg"}
