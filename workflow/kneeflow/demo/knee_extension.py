@@ -92,9 +92,12 @@ def true_properties(knee) -> dict:
 
 def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, properties_json, seed: int = 0,
                             step_deg: float = 5.0, noise_mm: float = 0.3, noise_deg: float = 0.3,
-                            contact=None, fe_settings: dict | None = None, activation: float = TRIAL_ACTIVATION) -> dict:
+                            contact=None, fe_settings: dict | None = None, activation: float = TRIAL_ACTIVATION,
+                            ef_settings: dict | None = None, max_flexion_deg: float | None = None) -> dict:
     """Simulate the truth knee's passive extension and write the measured (noisy) and true
-    kinematics and the true properties; return a summary."""
+    kinematics and the true properties; return a summary. ``ef_settings``: elastic-foundation
+    settings over the truth's grid spacing (e.g. ``{"force_direction": "target"}``);
+    ``max_flexion_deg``: the trial's frames up to this flexion only."""
     from ..calibrate.measured import MeasuredKinematics
     from ..calibrate.parameters import apply_parameters
     from ..calibrate.trial import TrialLoads, model_kinematics, simulate_trial
@@ -104,8 +107,11 @@ def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, prope
     contact = dict(contact or TRUTH_CONTACT)
     fe_settings = dict(fe_settings or TRUTH_FE)
     times, flexion = extension_flexion(Path(truth_sto), step_deg)
-    knee = knee_from_osim(knee_osim, contact=contact, fe_settings=fe_settings,
-                          contact_settings={"grid_spacing_m": TRUTH_GRID_SPACING_M})
+    if max_flexion_deg is not None:
+        keep = flexion <= np.deg2rad(max_flexion_deg) + 1e-12
+        times, flexion = times[keep], flexion[keep]
+    ef_settings = {"grid_spacing_m": TRUTH_GRID_SPACING_M, **(ef_settings or {})}
+    knee = knee_from_osim(knee_osim, contact=contact, fe_settings=fe_settings, contact_settings=ef_settings)
     truth = true_properties(knee)
     knee = apply_parameters(knee, {f"{b}.reference_strain": v for b, v in truth.items()})
     log.info("truth knee: passive extension %.0f -> %.0f deg, %d frames, contact %s",
@@ -134,13 +140,14 @@ def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, prope
         "trial": {"kind": "slow knee extension under uniform low co-activation of the knee muscles, gravity along "
                           "the femoral long axis", "activation": activation,
                   "frames": len(times), "flexion_deg": [float(np.rad2deg(flexion[0])), float(np.rad2deg(flexion[-1]))],
-                  "contact": contact, "grid_spacing_m": TRUTH_GRID_SPACING_M,
+                  "contact": contact, "grid_spacing_m": TRUTH_GRID_SPACING_M, "ef": ef_settings,
                   "fe": fe_settings if "fe" in contact.values() else None,
                   "noise": {"translation_mm": noise_mm, "rotation_deg": noise_deg, "seed": seed,
                             "distribution": "independent Gaussian per frame and coordinate"}},
         "seconds": time.perf_counter() - t0,
         "provenance": provenance({"seed": seed, "step_deg": step_deg, "noise_mm": noise_mm, "noise_deg": noise_deg,
-                                  "contact": contact, "fe": fe_settings},
+                                  "contact": contact, "fe": fe_settings, "ef": ef_settings,
+                                  "max_flexion_deg": max_flexion_deg},
                                  {"knee": knee_osim, "truth_sto": truth_sto}),
     }
     write_json(properties_json, summary)
