@@ -695,26 +695,33 @@ class FiniteElementContact:
         the dense C). Returns the pressure on ``working`` and the iterations (0: kept OSQP's)."""
         from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-        C, bw = self._C[np.ix_(working, working)], b[working]
+        bw = b[working]
         loaded = p > 1e-6 * max(float(p.max(initial=0.0)), 1e-300)
         scale = float(np.abs(bw).max())
         for iteration in range(1, 30):
             x = np.zeros(len(working))
+            nodes = working[loaded]
             if loaded.any():
                 try:
-                    x[loaded] = cho_solve(cho_factor(C[np.ix_(loaded, loaded)]), bw[loaded])
+                    x[loaded] = cho_solve(cho_factor(self._C[np.ix_(nodes, nodes)]), bw[loaded])
                 except LinAlgError:
                     return p, 0
             negative = loaded & (x < 0)
             if negative.any():
                 loaded &= ~negative
                 continue
-            gap = C @ x - bw
+            # C x over the loaded columns only (x is zero elsewhere): no working x working copy
+            gap = x[loaded] @ self._C[np.ix_(nodes, working)] - bw              # C symmetric: rows
             penetrating = ~loaded & (gap < -1e-10 * scale)
             if not penetrating.any():
                 return x, iteration
             loaded |= penetrating
         return p, 0
+
+    def _weighted_gap(self, pressure: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """g = C p - b at every pressure node, from the loaded nodes' rows of C only (C symmetric)."""
+        loaded = np.flatnonzero(pressure)
+        return pressure[loaded] @ self._C[loaded] - b
 
     def _solve_qp(self, b: np.ndarray, near: np.ndarray, wider: np.ndarray) -> tuple[np.ndarray, dict]:
         """min 1/2 p'Cp - b'p, p >= 0 over the working set (OSQP, warm-started, then polished),
@@ -730,7 +737,7 @@ class FiniteElementContact:
             if iterations:
                 pressure = np.zeros(len(self.nodes))
                 pressure[working] = p_working
-                gap = pressure[working] @ self._C[working] - b
+                gap = self._weighted_gap(pressure, b)
                 gap[working] = 0.0
                 if not np.any(gap < -1e-10 * float(np.abs(b).max())):
                     info.update(polish_iterations=iterations, warm_active_set=True, working_set=int(len(working)))
@@ -759,7 +766,7 @@ class FiniteElementContact:
             p_working, info["polish_iterations"] = self._polish(working, b, x * p_ref)
             pressure[:] = 0.0
             pressure[working] = p_working
-            gap = pressure[working] @ self._C[working] - b                  # weighted gap of all candidates
+            gap = self._weighted_gap(pressure, b)                           # of all candidates
             gap[working] = 0.0
             bad = np.flatnonzero(gap < -1e-10 * float(np.abs(b).max()))
             if len(bad) == 0:
@@ -873,7 +880,8 @@ class FiniteElementContact:
         K = -np.einsum("ma,mia->mi", normal, V).T @ (coupling.T @ dp)
         if geometric:
             w = (self.M @ pressure)[support]
-            K -= np.einsum("m,mia,mab,mjb->ij", w, V, hessian, V)
+            turned = w[:, None, None] * np.matmul(V, hessian)               # (s, n, 3): w_m v_mi' H_m
+            K -= turned.transpose(1, 0, 2).reshape(n, -1) @ V.transpose(1, 0, 2).reshape(n, -1).T
         return K
 
     def _result(self, pressure: np.ndarray, depth: np.ndarray) -> ContactResult:
