@@ -136,11 +136,14 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def target_gradient(target, points: np.ndarray, step_m: float = 1e-6) -> np.ndarray:
+def target_gradient(target, points: np.ndarray, step_m: float = 1e-6, normal: np.ndarray | None = None) -> np.ndarray:
     """grad phi (n, 3) of a target signed distance at points (n, 3): a :class:`SignedDistanceGrid`'s
     or :class:`CubicDistanceField`'s own (the derivative of its trilinear or cubic field), else
-    central differences of ``target(points)``."""
+    central differences of ``target(points)``. ``normal``: :func:`target_normal` at the same
+    points, if already known; on a cubic field it is the gradient itself (not looked up again)."""
     points = np.asarray(points, float)
+    if normal is not None and isinstance(target, CubicDistanceField):
+        return normal
     if isinstance(target, (SignedDistanceGrid, CubicDistanceField)):
         return target(points, gradient=True)[1]
     offsets = step_m * np.vstack([np.eye(3), -np.eye(3)])                     # (6, 3)
@@ -353,7 +356,7 @@ class ElasticFoundationContact:
             normal, hessian = target_normal(self.target, points, derivative=True)
             weight = self.pressure_derivative(result.depth_m[loaded], np.flatnonzero(loaded)) \
                 * result.triangle_area_m2[loaded]
-            K = (along(normal) * weight) @ along(target_gradient(self.target, points)).T
+            K = (along(normal) * weight) @ along(target_gradient(self.target, points, normal=normal)).T
             if geometric:
                 V = np.einsum("iab,kb->kia", A[:, :3, :], c)                  # v_ki (k, n, 3)
                 load = result.pressure_pa[loaded] * result.triangle_area_m2[loaded]

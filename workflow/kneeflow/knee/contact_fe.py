@@ -868,7 +868,8 @@ class FiniteElementContact:
         points = transform_points(X, x[:, :3])
         normal, hessian = target_normal(self.target, points, derivative=True)  # (s, 3), (s, 3, 3)
         V = np.einsum("iab,mb->mia", A[:, :3, :], x)                       # v_mi (s, n, 3)
-        D = -np.einsum("ma,mia->mi", target_gradient(self.target, points), V)   # (s, n): the gap's own
+        gradient = target_gradient(self.target, points, normal=normal)    # the gap's own
+        D = -np.einsum("ma,mia->mi", gradient, V)                          # (s, n)
         coupling = M_A[:, support].toarray()                              # (|A|, s)
         rhs = coupling @ D                                                # (M D)_A (|A|, n)
         C = self._C[np.ix_(active, active)]
