@@ -6,7 +6,7 @@ import trimesh
 
 from scipy import ndimage
 
-from kneeflow.geometry import CubicDistanceField, SignedDistanceGrid
+from kneeflow.geometry import CubicDistanceField, SignedDistanceGrid, SurfaceQuery
 
 
 def _sphere_grid(band_m=2e-3):
@@ -23,6 +23,48 @@ def test_values_near_the_surface_are_signed_distances():
     values = grid(directions * radii[:, None])
     # trilinear error ~ h^2 / (8 R) plus the faceting of the icosphere (~4 um)
     np.testing.assert_allclose(values, radii - 0.02, atol=3e-5)
+
+
+def _prism(outline_xy, triangles, height_m):
+    return trimesh.creation.extrude_triangulation(np.asarray(outline_xy, float), np.asarray(triangles), height_m)
+
+
+def _l_prism_inside(points, a=0.01, h=0.005):
+    x, y, z = points.T
+    return (x > 0) & (x < 2 * a) & (y > 0) & (y < 2 * a) & ~((x > a) & (y > a)) & (z > 0) & (z < h)
+
+
+def _wedge_inside(points, tip_deg=15.0, r=0.02, h=0.005):
+    """Triangle (0, 0), (r, 0), r (cos t, sin t) extruded to h: an acute edge of t degrees at the origin."""
+    t = np.radians(tip_deg)
+    x, y, z = points.T
+    s = np.sin(t) * x - np.cos(t) * y           # >= 0 below the edge at angle t
+    return (y > 0) & (s > 0) & (x + y * (1 - np.cos(t)) / np.sin(t) < r) & (z > 0) & (z < h)
+
+
+def test_signed_distance_sign_is_exact_at_edges_and_vertices():
+    """Random points around a concave (L-shaped) and a sharp (15 deg wedge) prism: the sign is the
+    analytic inside test's for every point (angle-weighted pseudo-normals). The closest face's
+    normal alone misclassifies points whose closest point is on the sharp edge."""
+    a, h, r, t = 0.01, 0.005, 0.02, np.radians(15.0)
+    l_prism = _prism([(0, 0), (2 * a, 0), (2 * a, a), (a, a), (a, 2 * a), (0, 2 * a)],
+                     [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 5)], h)
+    wedge = _prism([(0, 0), (r, 0), (r * np.cos(t), r * np.sin(t))], [(0, 1, 2)], h)
+    rng = np.random.default_rng(3)
+    naive_wrong = []
+    for mesh, inside in ((l_prism, _l_prism_inside), (wedge, _wedge_inside)):
+        if mesh.volume < 0:
+            mesh.invert()
+        lo, hi = mesh.bounds
+        points = rng.uniform(lo - 0.004, hi + 0.004, size=(20000, 3))
+        query = SurfaceQuery(mesh)
+        signed = query.signed_distance(points)
+        keep = np.abs(signed) > 1e-9
+        assert np.array_equal(signed[keep] < 0, inside(points[keep])), mesh
+        closest, face, distance = query.closest(points)
+        naive = np.einsum("ij,ij->i", points - closest, query.mesh.face_normals[face]) < 0
+        naive_wrong.append(np.count_nonzero(naive[keep] != inside(points[keep])))
+    assert naive_wrong[1] > 20, naive_wrong      # the sharp wedge's edge: the test can fail
 
 
 def test_far_nodes_carry_the_sign_of_their_side():

@@ -61,12 +61,46 @@ def closest_point_on_triangles(triangles: np.ndarray, points: np.ndarray) -> np.
     return out
 
 
-def with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float) -> trimesh.Trimesh:
-    """The same surface with no edge longer than ``max_edge_m`` (CAD-like slivers subdivided)."""
+def with_short_edges(mesh: trimesh.Trimesh, max_edge_m: float):
+    """The same surface with no edge longer than ``max_edge_m`` (CAD-like slivers subdivided), and
+    for each of its faces the index of the face of ``mesh`` it lies in."""
     if mesh.edges_unique_length.max() <= max_edge_m:
-        return mesh
-    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m)
-    return trimesh.Trimesh(vertices, faces, process=False)
+        return mesh, np.arange(len(mesh.faces))
+    vertices, faces, source_face = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=max_edge_m,
+                                                                    return_index=True)
+    return trimesh.Trimesh(vertices, faces, process=False), np.asarray(source_face, dtype=int)
+
+
+def angle_weighted_pseudo_normals(mesh: trimesh.Trimesh):
+    """Pseudo-normals of a triangle mesh for exact inside/outside tests (Baerentzen & Aanaes 2005,
+    IEEE TVCG 11(3) 243-253): ``(face, edge, vertex)``, unnormalised.
+
+    ``face`` (nf, 3): unit face normals; ``edge`` (nf, 3, 3): for each face the sum of the unit
+    normals of the faces sharing its edge opposite vertex 0, 1 and 2; ``vertex`` (nv, 3): the sum
+    of the unit normals of the faces around each vertex weighted by their angle there. Coincident
+    vertices are merged first, so a triangle soup shares its edges. For a closed, consistently
+    oriented mesh, the sign of (p - c) . n with n the pseudo-normal of the feature (face interior,
+    edge or vertex) that holds the point c closest to p is the side of p, exactly.
+    """
+    triangles = np.asarray(mesh.triangles, dtype=float)
+    cross = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    length = np.linalg.norm(cross, axis=1, keepdims=True)
+    face = np.divide(cross, length, out=np.zeros_like(cross), where=length > 0)
+    _, merged = trimesh.grouping.unique_rows(np.asarray(mesh.vertices, dtype=float))
+    faces = merged[np.asarray(mesh.faces)]
+    # the edge opposite vertex k joins the other two
+    opposite = np.stack([faces[:, [1, 2]], faces[:, [2, 0]], faces[:, [0, 1]]], axis=1).reshape(-1, 2)
+    _, edge_id = np.unique(np.sort(opposite, axis=1), axis=0, return_inverse=True)
+    edge_id = edge_id.reshape(-1)
+    edge_sum = np.zeros((edge_id.max() + 1, 3))
+    np.add.at(edge_sum, edge_id, np.repeat(face, 3, axis=0))
+    edge = edge_sum[edge_id].reshape(len(faces), 3, 3)
+    angles = trimesh.triangles.angles(triangles)
+    angles = np.nan_to_num(angles)
+    vertex_sum = np.zeros((merged.max() + 1, 3))
+    np.add.at(vertex_sum, faces.reshape(-1), (angles[:, :, None] * face[:, None, :]).reshape(-1, 3))
+    vertex = vertex_sum[merged]
+    return face, edge, vertex
 
 
 class SurfaceQuery:
@@ -81,7 +115,8 @@ class SurfaceQuery:
     def __init__(self, mesh: trimesh.Trimesh, candidates: int = 12, max_edge_m: float = 1.5e-3):
         from scipy.spatial import cKDTree
 
-        self.mesh = with_short_edges(mesh, max_edge_m)
+        self.source = mesh
+        self.mesh, self.source_face = with_short_edges(mesh, max_edge_m)
         self.triangles = self.mesh.triangles
         self.tree = cKDTree(self.mesh.triangles_center)
         self.k = min(candidates, len(self.mesh.faces))
@@ -128,15 +163,35 @@ class SurfaceQuery:
         return closest, face, distance
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Distance (m) to the surface, negative on the side opposite the closest face's normal.
+        """Distance (m) to the surface, negative inside (behind the surface).
 
-        For a closed, outward-oriented mesh that is negative inside; for an open articular
-        surface, negative behind it (the side its normals point away from). Exact near the
-        surface; far from an open surface the sign is that of the nearest face's plane.
+        The side is that of the angle-weighted pseudo-normal of the face, edge or vertex of the
+        original mesh holding the closest point (:func:`angle_weighted_pseudo_normals`): exact for
+        a closed, outward-oriented mesh, also where the closest point is on an edge or vertex (the
+        closest face's normal alone gives the wrong side there beside sharp or concave edges).
+        For an open articular surface: negative behind it; far from it the side of the nearest
+        feature's pseudo-normal.
         """
         points = np.asarray(points, dtype=float)
         closest, face, distance = self.closest(points)
-        side = np.einsum("ij,ij->i", points - closest, self.mesh.face_normals[face])
+        if not hasattr(self, "_pseudo_normals"):
+            self._pseudo_normals = angle_weighted_pseudo_normals(self.source)
+            self._source_triangles = np.asarray(self.source.triangles, dtype=float)
+            self._source_faces = np.asarray(self.source.faces)
+        face_normal, edge_normal, vertex_normal = self._pseudo_normals
+        source = self.source_face[face]
+        bary = trimesh.triangles.points_to_barycentric(self._source_triangles[source], closest)
+        on_feature = bary < 1e-7          # zero barycentric coordinates: on an edge (one) or a vertex (two)
+        count = on_feature.sum(axis=1)
+        normal = face_normal[source].copy()
+        edge_rows = np.flatnonzero(count == 1)
+        if edge_rows.size:
+            normal[edge_rows] = edge_normal[source[edge_rows], bary[edge_rows].argmin(axis=1)]
+        vertex_rows = np.flatnonzero(count >= 2)
+        if vertex_rows.size:
+            corner = self._source_faces[source[vertex_rows], bary[vertex_rows].argmax(axis=1)]
+            normal[vertex_rows] = vertex_normal[corner]
+        side = np.einsum("ij,ij->i", points - closest, normal)
         return np.where(side < 0, -distance, distance)
 
 
@@ -215,7 +270,7 @@ class SignedDistanceGrid:
     def cached(cls, mesh: trimesh.Trimesh, cache_dir=None, **kwargs) -> "SignedDistanceGrid":
         """The grid of ``mesh`` from an on-disk cache keyed by the mesh and settings (built and
         stored on a miss). ``cache_dir``: default ``$KNEEFLOW_CACHE`` or ``~/.cache/kneeflow``."""
-        path = cache_path("sdf", [mesh.vertices, mesh.faces, repr(sorted(kwargs.items())), "signed far field v2"],
+        path = cache_path("sdf", [mesh.vertices, mesh.faces, repr(sorted(kwargs.items())), "pseudo-normal sign v3"],
                           cache_dir)
         if path.is_file():
             try:
