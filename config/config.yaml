@@ -52,6 +52,8 @@ calibration:                    # knee-extension calibration (subjects with a ca
   seed: 0
   dofs: [ap, ie]                # DOFs in the objective: sum of weight x RMS (mm, deg)
   weights: {ap: 1.0, ie: 1.0}
+  measurement_noise: {ap: 0.3, ie: 0.3}   # the trial's stated noise sd (mm, deg): floor of the identifiability's
+                                # residual noise (the demo trial's, kneeflow.demo.knee_extension)
   contact: ef                   # ef | fe | per pair, e.g. {knee_contact: fe, pf_contact: ef}
   activation: 0.10              # knee muscles without a tension in the loads (the demo trial's co-activation)
   gravity: true

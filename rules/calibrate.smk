@@ -49,7 +49,7 @@ rule calibration_design:
         # settings reruns calibrate only)
         section=lambda wc: {k: v for k, v in config.get("calibration", {}).items()
                             if k not in ("refinement_calls", "polish_iterations", "polish_starts", "batch",
-                                          "identifiable_within_sd")},
+                                          "identifiable_within_sd", "measurement_noise")},
         chunks=lambda wc: design_chunk_count(),
     log:
         "logs/{subject}/calibration_design_{chunk}.log",

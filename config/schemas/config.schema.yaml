@@ -105,6 +105,11 @@ properties:
       frame_stride: {type: integer, minimum: 1, default: 1}
       max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.25}
       identifiable_within_sd: {type: number, exclusiveMinimum: 0, maximum: 10, default: 1.0, description: "a parameter is identifiable when its linearised 95 % half-width is at most this many literature sd"}
+      measurement_noise:
+        description: "the measured kinematics' noise sd per DOF (mm, deg): the identifiability's noise estimate is at least this"
+        type: [object, "null"]
+        propertyNames: {enum: [ap, ml, si, ie, vv]}
+        additionalProperties: {type: number, minimum: 0, maximum: 100}
       contact:
         description: "ef or fe for every contact pair, or per pair ({knee_contact: fe, pf_contact: ef})"
         oneOf:

@@ -60,6 +60,9 @@ def test_failed_points_are_recorded_and_too_many_stop_the_design():
     ({"design_points": 1}, r"calibration\.design_points: expected an integer >= 2"),
     ({"desing_points": 8}, r"calibration config: desing_points"),
     ({"max_failed_fraction": 1.5}, r"calibration\.max_failed_fraction"),
+    ({"measurement_noise": {"ap": -0.3}}, r"calibration\.measurement_noise\.ap: expected a number in \[0, 100\]"),
+    ({"measurement_noise": {"flexion": 0.3}}, r"calibration\.measurement_noise\.flexion: expected one of ap"),
+    ({"measurement_noise": 0.3}, r"calibration\.measurement_noise: expected a mapping"),
 ])
 def test_calibration_settings_are_checked(section, message):
     from kneeflow.calibrate.stage import settings_from_config
@@ -67,6 +70,13 @@ def test_calibration_settings_are_checked(section, message):
 
     with pytest.raises(InputError, match=message):
         settings_from_config(section)
+
+
+def test_measurement_noise_reaches_the_settings():
+    from kneeflow.calibrate.stage import settings_from_config
+
+    assert settings_from_config({"measurement_noise": {"ap": 0.3, "ie": 1}}).measurement_noise == {"ap": 0.3, "ie": 1.0}
+    assert settings_from_config({}).measurement_noise == {}
 
 
 def test_design_chunks_round_trip_in_design_order_and_reject_stale_tables(tmp_path):

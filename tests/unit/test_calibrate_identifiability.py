@@ -80,3 +80,20 @@ def test_a_parameter_without_effect_leaves_the_others_estimable():
     table = table.set_index("parameter")
     assert np.isinf(table.loc["slack", "standard_error"]) and not table.loc["slack", "identifiable"]
     assert table.loc["a", "standard_error"] == pytest.approx(SIGMA / np.sqrt(a @ a), rel=1e-9)
+
+
+def test_a_stated_measurement_noise_floors_the_residual_noise():
+    """A fit whose residuals are smaller than the stated noise (it followed part of it) is
+    weighted by the stated noise: the standard error grows by their ratio; a larger residual
+    noise is kept."""
+    a = np.ones(N) * 10.0
+    b = np.linspace(-1, 1, N) * 5.0
+    args = (["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.01, "b": 0.01}, {"ap": _residual() * 0.5},
+            {"a": {"ap": a}, "b": {"ap": b}})
+    fitted = parameter_identifiability(*args).set_index("parameter")
+    floored = parameter_identifiability(*args, noise_floor={"ap": SIGMA}).set_index("parameter")
+    assert floored.attrs["residual_sd"]["ap"] == SIGMA
+    assert floored.loc["a", "standard_error"] == pytest.approx(2 * fitted.loc["a", "standard_error"], rel=1e-9)
+    assert fitted.loc["a", "identifiable"] and not floored.loc["a", "identifiable"]   # 1.96 x 0.15 / 44.7 <= 0.01 < 1.96 x 0.3 / 44.7
+    low = parameter_identifiability(*args, noise_floor={"ap": 0.01}).set_index("parameter")
+    assert low.loc["a", "standard_error"] == pytest.approx(fitted.loc["a", "standard_error"], rel=1e-12)

@@ -53,6 +53,7 @@ class CalibrationSettings:
     acl_bundles: tuple = ("ACLam", "ACLpl")
     pcl_bundles: tuple = ("PCLal", "PCLpm")
     identifiable_within_sd: float = 1.0              # 95 % half-width <= this x the parameter's sd
+    measurement_noise: dict = field(default_factory=dict)  # DOF -> stated noise sd (mm, deg): sigma_d's floor
 
 
 def evaluate(values: dict, spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads,
@@ -239,4 +240,5 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
                                                for v, (run, _, _) in steps])
         jacobians[p.name] = per_dof if all(v is not None for v in per_dof.values()) else None
     return parameter_identifiability([p.name for p in parameters], found.values, {p.name: p.sd for p in parameters},
-                                     residuals, jacobians, settings.identifiable_within_sd)
+                                     residuals, jacobians, settings.identifiable_within_sd,
+                                     noise_floor=settings.measurement_noise)

@@ -5,7 +5,9 @@ optimum the model is linear in theta, m_d(t; theta) ~ m_d(t; theta*) + J_d(t) (t
 with the Jacobian J from the sensitivity runs at theta* +- 1 sd of each parameter (central
 differences; one-sided where a step is clipped at a bound). With residual noise sigma_d per DOF,
 estimated from the calibrated fit as sigma_d^2 = RSS_d / (n_d (1 - p / N)) (the usual nonlinear
-least-squares estimate, spread over the DOFs; N observations, p parameters), the Fisher
+least-squares estimate, spread over the DOFs; N observations, p parameters), raised to the
+measurement's stated noise where one is given (``noise_floor``: a fit that follows part of the
+noise understates it, and so would overstate what the data identify), the Fisher
 information is F = sum_d J_d^T J_d / sigma_d^2 and the linearised covariance of the estimate
 C = F^-1 (Cramer-Rao; Bates & Watts 1988, *Nonlinear Regression Analysis*, ch. 2).
 
@@ -40,21 +42,24 @@ def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
 
 
 def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, residuals: dict,
-                              jacobians: dict, within_sd: float = 1.0) -> pd.DataFrame:
+                              jacobians: dict, within_sd: float = 1.0, noise_floor: dict | None = None) -> pd.DataFrame:
     """The identifiability table (module docstring).
 
     ``residuals``: DOF -> calibrated model minus measured (frames,), mm or deg; ``jacobians``:
     parameter -> DOF -> d(model)/d(parameter) (frames,) or None (not estimable: no step moved it,
     or a step failed). Returns one row per parameter: value, prior_sd, standard_error,
     standard_error_alone, half_width_95, strongest_correlation, correlated_with, identifiable
-    (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF.
+    (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF. ``noise_floor``:
+    DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d.
     """
     dofs = list(residuals)
     n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
     usable = [p for p in names if jacobians.get(p) is not None and all(jacobians[p].get(d) is not None for d in dofs)]
     p = len(usable)
     dof_factor = max(1.0 - p / n_obs, 1.0 / n_obs) if n_obs else 1.0
-    sigma = {d: max(float(np.sqrt(np.mean(np.square(residuals[d])) / dof_factor)), 1e-12) for d in dofs}
+    floor = noise_floor or {}
+    sigma = {d: max(float(np.sqrt(np.mean(np.square(residuals[d])) / dof_factor)), float(floor.get(d, 0.0)), 1e-12)
+             for d in dofs}
     if p:
         J = np.vstack([np.column_stack([np.asarray(jacobians[q][d], float) for q in usable]) / sigma[d]
                        for d in dofs])

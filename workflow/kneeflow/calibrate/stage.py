@@ -33,11 +33,11 @@ from .calibrate import CalibrationSettings, calibrate, design_chunk
 from .design import DesignFailed, Evaluation, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
-from .trial import TrialLoads, read_muscle_forces
+from .trial import DOFS, TrialLoads, read_muscle_forces
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch",
                 "seed", "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd",
-                "contact", "derived_meshes", "posture", "activation", "gravity", "equilibrium", "fe", "ef",
+                "measurement_noise", "contact", "derived_meshes", "posture", "activation", "gravity", "equilibrium", "fe", "ef",
                 "points_per_job"}            # the workflow's design chunking (rules/calibrate.smk)
 
 
@@ -68,6 +68,18 @@ def settings_from_config(section: dict) -> CalibrationSettings:
         if not 0 < value <= 10:
             raise InputError(None, "calibration.identifiable_within_sd", "a number in (0, 10]", value)
         kwargs["identifiable_within_sd"] = value
+    if section.get("measurement_noise") is not None:
+        noise = section["measurement_noise"]
+        if not isinstance(noise, dict):
+            raise InputError(None, "calibration.measurement_noise", "a mapping DOF -> noise sd (mm, deg)", repr(noise))
+        kwargs["measurement_noise"] = {}
+        for dof, value in noise.items():
+            if dof not in DOFS:
+                raise InputError(None, f"calibration.measurement_noise.{dof}", f"one of {', '.join(DOFS)}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 100:
+                raise InputError(None, f"calibration.measurement_noise.{dof}", "a number in [0, 100] (mm or deg)",
+                                 repr(value))
+            kwargs["measurement_noise"][dof] = float(value)
     return CalibrationSettings(**kwargs)
 
 
