@@ -96,7 +96,8 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
         "identifiable_recovered": all(v["recovered"] for v in identified.values()) if identified else None,
         "tolerance": tolerance,
         "identifiability_rule": ("the calibration's linearised 95 % half-width (Fisher information of the "
-                                 "+-1 sd runs, residual noise from the fit, correlations included) is at most "
+                                 "+-1 sd runs, residual noise from the fit or calibration.measurement_noise, "
+                                 "whichever is larger, correlations included) is at most "
                                  f"{within if within is not None else 'calibration.identifiable_within_sd'} x "
                                  "the parameter's sd (identifiability.csv)"),
     }
