@@ -59,9 +59,9 @@ def test_a_shorter_trial_with_conservative_elastic_foundation(tmp_path):
     patellofemoral forces along the femoral normal) and are recorded with the truth."""
     from kneeflow.demo.knee_extension import TRUTH_GRID_SPACING_M, generate_knee_extension
     summary = generate_knee_extension(KNEE, MOTION, tmp_path / "measured.csv", tmp_path / "truth.csv",
-                                      tmp_path / "truth.json", step_deg=15.0, max_flexion_deg=40.0,
+                                      tmp_path / "truth.json", step_deg=10.0, max_flexion_deg=25.0,
                                       ef_settings={"force_direction": "target"})
     measured = pd.read_csv(tmp_path / "measured.csv")
-    np.testing.assert_allclose(measured["tf_flexion_deg"], [0, 15, 30], atol=1e-6)
+    np.testing.assert_allclose(measured["tf_flexion_deg"], [0, 10, 20], atol=1e-6)
     assert summary["trial"]["ef"] == {"grid_spacing_m": TRUTH_GRID_SPACING_M, "force_direction": "target"}
-    assert json.loads((tmp_path / "truth.json").read_text())["trial"]["flexion_deg"] == pytest.approx([0.0, 30.0])
+    assert json.loads((tmp_path / "truth.json").read_text())["trial"]["flexion_deg"] == pytest.approx([0.0, 20.0])
