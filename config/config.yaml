@@ -10,6 +10,7 @@ demo:                           # the generated demo subject (resources/demo/)
   spacing_mm: 0.5               # CT voxel size
   noise_hu: 20.0                # Gaussian image noise (SD)
   psf_sigma_mm: 0.4             # Gaussian point-spread (SD)
+  knee_extension_step_deg: 5.0  # one frame of the measured knee extension per this much flexion (0-90 deg: 19)
 
 segment:
   image_units: mm               # spatial units the NIfTI header must declare (mm or m)

@@ -38,6 +38,18 @@ def package_files(*relative):
     return [str(Path(workflow.basedir) / "workflow" / "kneeflow" / r) for r in relative]
 
 
+#: the demo settings only the knee-extension trial reads (editing them reruns it and what follows,
+#: not the demo's CT or motion trials)
+DEMO_KNEE_EXTENSION_KEYS = ("knee_extension_step_deg",)
+
+
+def demo_settings(knee_extension=False):
+    """The config's ``demo:`` section as a rule's params: without the knee-extension trial's keys,
+    or (``knee_extension``) with them."""
+    section = dict(config.get("demo", {}))
+    return section if knee_extension else {k: v for k, v in section.items() if k not in DEMO_KNEE_EXTENSION_KEYS}
+
+
 def subject(wildcards):
     return SUBJECTS[wildcards.subject]
 

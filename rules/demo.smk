@@ -13,7 +13,7 @@ rule demo_subject:
         poses="resources/demo/truth/poses.json",
         subject="resources/demo/subject.json",
     params:
-        demo=config.get("demo", {}),
+        demo=demo_settings(),
     log:
         "logs/demo/demo_subject.log",
     benchmark:
@@ -36,7 +36,7 @@ rule demo_trials:
         # the knee-extension motion's true coordinates (rule demo_knee_extension reads its flexion)
         knee_extension_truth="resources/demo/trials/knee_extension_truth.sto",
     params:
-        demo=config.get("demo", {}),
+        demo=demo_settings(),
         mass_kg=SUBJECTS["demo"]["mass_kg"] if "demo" in SUBJECTS else 75.0,
         height_m=SUBJECTS["demo"]["height_m"] if "demo" in SUBJECTS else 1.75,
     log:
@@ -62,7 +62,7 @@ rule demo_knee_extension:
         truth="resources/demo/truth/knee_extension_kinematics.csv",
         properties="resources/demo/truth/ligament_properties.json",
     params:
-        demo=config.get("demo", {}),
+        demo=demo_settings(knee_extension=True),
     log:
         "logs/demo/demo_knee_extension.log",
     benchmark:
@@ -113,7 +113,7 @@ rule demo_lunge:
         forces="resources/demo/truth/lunge_knee_forces.csv",
         summary="resources/demo/truth/lunge.json",
     params:
-        demo=config.get("demo", {}),
+        demo=demo_settings(),
         time_step_s=config.get("prediction", {}).get("time_step_s", 0.01),
         min_flexion_deg=config.get("prediction", {}).get("min_flexion_deg", 20),
     log:

@@ -22,6 +22,7 @@ properties:
       spacing_mm: {type: number, exclusiveMinimum: 0.05, maximum: 3.0, default: 0.5}
       noise_hu: {type: number, minimum: 0, maximum: 500, default: 20.0}
       psf_sigma_mm: {type: number, minimum: 0, maximum: 5, default: 0.4}
+      knee_extension_step_deg: {type: number, minimum: 0.5, maximum: 15, default: 5.0}
   segment:
     type: object
     additionalProperties: false

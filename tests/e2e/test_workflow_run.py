@@ -80,6 +80,18 @@ def test_editing_a_segment_value_reruns_segment_only(repo, workdir, tmp_path):
     assert "segment" in out and "demo_subject" not in out.split("Job stats")[-1]
 
 
+def test_editing_the_demo_knee_extension_step_reruns_that_trial_not_the_demo_ct(repo, workdir, tmp_path):
+    override = tmp_path / "override.yaml"
+    override.write_text("demo:\n  knee_extension_step_deg: 2.5\n")
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
+                          "--configfile", str(override)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    stats = (run.stdout + run.stderr).split("Job stats")[-1]
+    assert "demo_knee_extension" in stats and "calibrate" in stats
+    for upstream in ("demo_subject", "demo_trials", "segment", "knee_assemble"):
+        assert upstream not in stats, upstream
+
+
 def test_user_label_map_round_trip(workdir, tmp_path):
     """The stage's own label map, given back as a user label map (as from 3D Slicer), gives the same surfaces."""
     kneeflow = Path(sys.executable).parent / "kneeflow"

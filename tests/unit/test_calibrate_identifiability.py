@@ -97,3 +97,26 @@ def test_a_stated_measurement_noise_floors_the_residual_noise():
     assert fitted.loc["a", "identifiable"] and not floored.loc["a", "identifiable"]   # 1.96 x 0.15 / 44.7 <= 0.01 < 1.96 x 0.3 / 44.7
     low = parameter_identifiability(*args, noise_floor={"ap": 0.01}).set_index("parameter")
     assert low.loc["a", "standard_error"] == pytest.approx(fitted.loc["a", "standard_error"], rel=1e-12)
+
+
+def test_a_parameter_left_at_a_bound_is_not_identifiable_and_if_inert_the_others_are_conditional():
+    """The demo at 2.5 deg frames: LCL at its lower bound (slack, no effect) made MCLs look
+    identifiable (half-width 0.012) with an error of 0.024, the LCL-MCLs trade-off unseen there."""
+    a = np.ones(N) * 10.0
+    b = np.linspace(-1, 1, N) * 5.0
+    args = (["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.01, "b": 0.01}, {"ap": _residual()})
+    strong = parameter_identifiability(*args, {"a": {"ap": a}, "b": {"ap": b * 10}}, within_sd=2.0).set_index("parameter")
+    assert strong["identifiable"].all()
+    # b pinned at a bound where it acts: b not identifiable, a still is
+    pinned = parameter_identifiability(*args, {"a": {"ap": a}, "b": {"ap": b * 10}}, within_sd=2.0,
+                                       at_bound={"b": "upper"}).set_index("parameter")
+    assert pinned.loc["a", "identifiable"] and not pinned.loc["b", "identifiable"]
+    assert "upper bound" in pinned.loc["b", "note"]
+    # b at a bound with no effect there: a is conditional on it, not shown identifiable
+    inert = parameter_identifiability(*args, {"a": {"ap": a}, "b": {"ap": b * 1e-6}}, within_sd=2.0,
+                                      at_bound={"b": "lower"}).set_index("parameter")
+    assert not inert["identifiable"].any()
+    assert "conditional on b" in inert.loc["a", "note"]
+    # the same inert b away from its bounds leaves a identifiable (the linear view)
+    free = parameter_identifiability(*args, {"a": {"ap": a}, "b": {"ap": b * 1e-6}}, within_sd=2.0).set_index("parameter")
+    assert free.loc["a", "identifiable"]

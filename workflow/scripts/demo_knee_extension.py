@@ -8,7 +8,8 @@ def main():
     demo = snakemake.params.demo
     out = snakemake.output
     generate_knee_extension(snakemake.input.knee, snakemake.input.truth_motion, out.measured, out.truth,
-                            out.properties, seed=int(demo.get("seed", 0)))
+                            out.properties, seed=int(demo.get("seed", 0)),
+                            step_deg=float(demo.get("knee_extension_step_deg", 5.0)))
 
 
 run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)

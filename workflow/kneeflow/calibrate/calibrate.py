@@ -239,6 +239,12 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
                                               [(v, np.asarray(run["kinematics"][column], float) * scale)
                                                for v, (run, _, _) in steps])
         jacobians[p.name] = per_dof if all(v is not None for v in per_dof.values()) else None
+    at_bound = {}
+    for p in parameters:
+        tolerance = 1e-6 * (p.upper - p.lower)
+        value = float(found.values[p.name])
+        if value <= p.lower + tolerance or value >= p.upper - tolerance:
+            at_bound[p.name] = "lower" if value <= p.lower + tolerance else "upper"
     return parameter_identifiability([p.name for p in parameters], found.values, {p.name: p.sd for p in parameters},
                                      residuals, jacobians, settings.identifiable_within_sd,
-                                     noise_floor=settings.measurement_noise)
+                                     noise_floor=settings.measurement_noise, at_bound=at_bound)

@@ -17,6 +17,13 @@ known beforehand. The one-at-a-time error 1 / sqrt(F_jj) (the others held) is re
 where it is much smaller than sqrt(C_jj), the parameter trades off against another (the strongest
 correlation C_ij / sqrt(C_ii C_jj) and its partner are reported), which a +-1 sd step alone
 cannot show.
+
+A parameter the calibration left at a bound of its range is not identifiable (its estimate is
+the bound, not a minimum of the fit, and the linearisation does not describe it). Where such a
+parameter has no effect there (even alone its half-width exceeds ``within_sd`` sd: e.g. a bundle
+slack at its lowest reference strain), the data do not rule out its other values, where it acts
+and would trade off against the others, which the linearisation at the bound cannot see; the
+others are then reported as not identifiable either (conditional on it), not as identifiable.
 """
 
 from __future__ import annotations
@@ -42,7 +49,8 @@ def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
 
 
 def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, residuals: dict,
-                              jacobians: dict, within_sd: float = 1.0, noise_floor: dict | None = None) -> pd.DataFrame:
+                              jacobians: dict, within_sd: float = 1.0, noise_floor: dict | None = None,
+                              at_bound: dict | None = None) -> pd.DataFrame:
     """The identifiability table (module docstring).
 
     ``residuals``: DOF -> calibrated model minus measured (frames,), mm or deg; ``jacobians``:
@@ -50,7 +58,8 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     or a step failed). Returns one row per parameter: value, prior_sd, standard_error,
     standard_error_alone, half_width_95, strongest_correlation, correlated_with, identifiable
     (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF. ``noise_floor``:
-    DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d.
+    DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d. ``at_bound``:
+    parameter -> "lower" or "upper" for those the calibration left at a bound (module docstring).
     """
     dofs = list(residuals)
     n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
@@ -103,6 +112,22 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
                    identifiable=bool(half <= within_sd * float(prior_sd[name])),
                    note="its effect is a combination of the others' (or none)" if unseen[j] else "")
         rows.append(row)
+    bounded = {name: side for name, side in (at_bound or {}).items() if name in names}
+    by_name = {row["parameter"]: row for row in rows}
+    for name, side in bounded.items():
+        row = by_name[name]
+        row["identifiable"] = False
+        row["note"] = "; ".join(filter(None, [row["note"], f"at its {side} bound: the estimate is the bound, "
+                                                           "not a minimum of the fit"]))
+    # a bounded parameter without effect even alone: the others hold only if it stays there
+    inert = [name for name in bounded
+             if not Z_95 * by_name[name]["standard_error_alone"] <= within_sd * float(prior_sd[name])]
+    if inert:
+        for row in rows:
+            if row["parameter"] not in bounded and row["identifiable"]:
+                row["identifiable"] = False
+                row["note"] = "; ".join(filter(None, [row["note"], f"conditional on {', '.join(inert)} (at a bound, "
+                                                                   "no effect there): not shown identifiable"]))
     table = pd.DataFrame(rows)
     table.attrs["residual_sd"] = sigma
     return table

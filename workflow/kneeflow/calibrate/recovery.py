@@ -99,7 +99,9 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
                                  "+-1 sd runs, residual noise from the fit or calibration.measurement_noise, "
                                  "whichever is larger, correlations included) is at most "
                                  f"{within if within is not None else 'calibration.identifiable_within_sd'} x "
-                                 "the parameter's sd (identifiability.csv)"),
+                                 "the parameter's sd (identifiability.csv); a parameter left at a bound is not "
+                                 "identifiable, and where it has no effect there neither are the others "
+                                 "(conditional on it)"),
     }
 
 
