@@ -1,9 +1,13 @@
-"""End to end: `snakemake --cores 2` on the default config (demo subject) in a fresh folder.
+"""End to end: `snakemake --cores 2` on the demo subject in a fresh folder, every stage, with the
+default config except a small calibration design and gain tuning (``quick_config.yaml``: the
+CI run; the default sizes and the calibration and lunge acceptance on them are in
+``test_workflow_default_run.py``, marked slow).
 
 Checks the acceptance on the demo: surfaces within 0.2 mm mean / 0.6 mm p95 of the
 truth, implants within 0.5 mm / 0.5 deg (automatic and from 5 mm / 5 deg perturbed starts);
 that a second run has nothing to do, and that editing one segmentation value reruns the
-segmentation only; the demo calibration recovers its hidden truth (issue 5).
+segmentation only; that the calibration and the prediction run through and write what they
+should.
 """
 import json
 import subprocess
@@ -14,13 +18,14 @@ import numpy as np
 import pytest
 
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"
+QUICK = Path(__file__).with_name("quick_config.yaml")
 
 
 @pytest.fixture(scope="module")
 def workdir(repo, tmp_path_factory):
     work = tmp_path_factory.mktemp("workflow")
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(work), "--cores", "2"],
-                         capture_output=True, text=True)
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(work), "--cores", "2",
+                          "--configfile", str(QUICK)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
     return work
 
@@ -64,7 +69,8 @@ def test_demo_implants_within_limits(workdir):
 
 
 def test_second_run_has_nothing_to_do(repo, workdir):
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n"],
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
+                          "--configfile", str(QUICK)],
                          capture_output=True, text=True)
     assert run.returncode == 0
     assert "Nothing to be done" in run.stdout + run.stderr
@@ -74,7 +80,7 @@ def test_editing_a_segment_value_reruns_segment_only(repo, workdir, tmp_path):
     override = tmp_path / "override.yaml"
     override.write_text("segment:\n  taubin_iterations: 12\n")
     run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
-                          "--configfile", str(override)], capture_output=True, text=True)
+                          "--configfile", str(QUICK), str(override)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     out = run.stdout + run.stderr
     assert "segment" in out and "demo_subject" not in out.split("Job stats")[-1]
@@ -84,7 +90,7 @@ def test_editing_the_demo_knee_extension_step_reruns_that_trial_not_the_demo_ct(
     override = tmp_path / "override.yaml"
     override.write_text("demo:\n  knee_extension_step_deg: 2.5\n")
     run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
-                          "--configfile", str(override)], capture_output=True, text=True)
+                          "--configfile", str(QUICK), str(override)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     stats = (run.stdout + run.stderr).split("Job stats")[-1]
     assert "demo_knee_extension" in stats and "calibrate" in stats
@@ -138,48 +144,35 @@ def test_demo_scaling_recovers_the_subject_size(workdir):
         assert abs(factors[body][1] / expected - 1.0) <= 0.02, (body, factors[body], expected)
 
 
-def test_demo_calibration_fits_within_the_noise(workdir):
-    """Issue 5 on the demo, in the default run: the calibrated AP and IE RMS within 1.2 x the
-    measurement noise; every reference strain rated identifiable or not; every one rated
-    identifiable within 0.02 of the hidden truth; the design, refinement and polish as configured."""
-    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
-    assert validation["fit_within_limit"], validation["fit"]
-    # None when none is identifiable (the strict xfail below)
-    assert validation["identifiable_recovered"] is not False, {k: validation["parameters"][k]
-                                                               for k in validation["identifiable"]}
-    assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
+def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
+    """The calibration of the quick run: the configured design, refinement and polish; the best
+    objective below the model's initial one; every reference strain rated identifiable or not;
+    the validation against the hidden truth written."""
     import pandas as pd
 
-    phases = list(pd.read_csv(workdir / "results" / "demo" / "calibration" / "doe.csv")["phase"])
-    assert phases.count("design") == 64 and phases.count("refinement") == 30
-    # the default polish: 2 starts x (1 + 4 iterations x (5 parameters + 2)) evaluations at most
-    assert 0 < phases.count("polish") <= 2 * (1 + 4 * 7) and len(phases) == 94 + phases.count("polish")
-    assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8
+    out = workdir / "results" / "demo" / "calibration"
+    for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv", "kinematics.csv", "qc.json"):
+        assert (out / name).is_file(), name
+    qc = json.loads((out / "qc.json").read_text())
+    assert qc["best_objective"] < qc["initial"]["objective"], qc
+    phases = list(pd.read_csv(out / "doe.csv")["phase"])
+    assert phases.count("design") == 16 and phases.count("refinement") == 4
+    assert 0 < phases.count("polish") <= 1 + 1 * 7
+    validation = json.loads((out / "validation.json").read_text())
+    assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
+    assert set(validation["fit"]) == {"ap", "ie"}
 
 
-@pytest.mark.xfail(strict=True, reason="issue 5 open: with the demo trial's stated noise (0.3 mm / 0.3 deg, "
-                   "calibration.measurement_noise) no reference strain's 95 % half-width is within its sd "
-                   "(0.023-0.25 at 9afa577), so none is shown identifiable and the recovery is not demonstrated")
-def test_demo_calibration_identifies_and_recovers_a_reference_strain(workdir):
-    """Issue 5's recovery on the demo: at least one reference strain identifiable, all of them within 0.02."""
-    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
-    assert validation["identifiable"], validation["parameters"]
-    assert validation["identifiable_recovered"], {k: validation["parameters"][k] for k in validation["identifiable"]}
-
-
-def test_demo_lunge_prediction_against_the_truth(workdir):
-    """Issue 6 on the demo, in the default run: the lunge predicted by the calibrated knee under
-    the musculoskeletal stage's loads (PID quadriceps and rotation), against the truth knee's lunge:
-    tracking within 1 deg, secondary kinematics within 1 mm / 1 deg RMS, TF contact within 5 % of
-    its peak; every output file present, saturation reported."""
+def test_demo_lunge_prediction_runs_through(workdir):
+    """The lunge prediction of the quick run: every output file, the tuning as configured,
+    saturation reported, flexion tracked (within 1 deg RMS) and the validation written."""
     out = workdir / "results" / "demo" / "prediction" / "lunge"
     for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json"):
         assert (out / name).is_file(), name
     assert list((out / "pressure").glob("*.ply"))
-    validation = json.loads((out / "validation.json").read_text())
-    assert validation["tracking_within_limits"], validation["dofs"]
-    assert validation["secondary_within_limits"], validation["dofs"]
-    assert validation["tf_contact"]["within_limit"], validation["tf_contact"]
     qc = json.loads((out / "qc.json").read_text())
-    assert qc["rotation_tracked"] and qc["tuning_candidates"] == 20
+    assert qc["tuning_candidates"] == 4
     assert "quadriceps_saturated_steps" in qc and "rotation_saturated_steps" in qc
+    validation = json.loads((out / "validation.json").read_text())
+    assert {"tracking_within_limits", "secondary_within_limits", "tf_contact"} <= set(validation)
+    assert validation["dofs"]["flexion"]["rms"] <= 1.0, validation["dofs"]

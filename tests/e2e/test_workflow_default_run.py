@@ -1,0 +1,72 @@
+"""End to end on the default config, as `make run` does: the demo's calibration (64-point design,
+30 Bayesian evaluations, polish) and lunge prediction (20 tuning points) against their hidden
+truths, the acceptance of issues 5 and 6 on the demo. Slow (about 35 min on a slow 2-core
+machine): `make test-all`; `make test` runs the same chain on a small design
+(``test_workflow_run.py``).
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+SNAKEMAKE = Path(sys.executable).parent / "snakemake"
+
+
+@pytest.fixture(scope="module")
+def workdir(repo, tmp_path_factory):
+    work = tmp_path_factory.mktemp("workflow_default")
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(work), "--cores", "2"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return work
+
+
+def test_demo_calibration_fits_within_the_noise(workdir):
+    """Issue 5 on the demo, in the default run: the calibrated AP and IE RMS within 1.2 x the
+    measurement noise; every reference strain rated identifiable or not; every one rated
+    identifiable within 0.02 of the hidden truth; the design, refinement and polish as configured."""
+    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
+    assert validation["fit_within_limit"], validation["fit"]
+    # None when none is identifiable (the strict xfail below)
+    assert validation["identifiable_recovered"] is not False, {k: validation["parameters"][k]
+                                                               for k in validation["identifiable"]}
+    assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
+    import pandas as pd
+
+    phases = list(pd.read_csv(workdir / "results" / "demo" / "calibration" / "doe.csv")["phase"])
+    assert phases.count("design") == 64 and phases.count("refinement") == 30
+    # the default polish: 2 starts x (1 + 4 iterations x (5 parameters + 2)) evaluations at most
+    assert 0 < phases.count("polish") <= 2 * (1 + 4 * 7) and len(phases) == 94 + phases.count("polish")
+    assert len(list((workdir / "results" / "demo" / "calibration" / "design").glob("chunk_*.csv"))) == 8
+
+
+@pytest.mark.xfail(strict=True, reason="issue 5 open: with the demo trial's stated noise (0.3 mm / 0.3 deg, "
+                   "calibration.measurement_noise) no reference strain's 95 % half-width is within its sd "
+                   "(0.023-0.25 at 9afa577), so none is shown identifiable and the recovery is not demonstrated")
+def test_demo_calibration_identifies_and_recovers_a_reference_strain(workdir):
+    """Issue 5's recovery on the demo: at least one reference strain identifiable, all of them within 0.02."""
+    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
+    assert validation["identifiable"], validation["parameters"]
+    assert validation["identifiable_recovered"], {k: validation["parameters"][k] for k in validation["identifiable"]}
+
+
+def test_demo_lunge_prediction_against_the_truth(workdir):
+    """Issue 6 on the demo, in the default run: the lunge predicted by the calibrated knee under
+    the musculoskeletal stage's loads (PID quadriceps and rotation), against the truth knee's lunge:
+    tracking within 1 deg, secondary kinematics within 1 mm / 1 deg RMS, TF contact within 5 % of
+    its peak; every output file present, saturation reported."""
+    out = workdir / "results" / "demo" / "prediction" / "lunge"
+    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json"):
+        assert (out / name).is_file(), name
+    assert list((out / "pressure").glob("*.ply"))
+    validation = json.loads((out / "validation.json").read_text())
+    assert validation["tracking_within_limits"], validation["dofs"]
+    assert validation["secondary_within_limits"], validation["dofs"]
+    assert validation["tf_contact"]["within_limit"], validation["tf_contact"]
+    qc = json.loads((out / "qc.json").read_text())
+    assert qc["rotation_tracked"] and qc["tuning_candidates"] == 20
+    assert "quadriceps_saturated_steps" in qc and "rotation_saturated_steps" in qc
