@@ -176,3 +176,6 @@ def test_demo_lunge_prediction_runs_through(workdir):
     validation = json.loads((out / "validation.json").read_text())
     assert {"tracking_within_limits", "secondary_within_limits", "tf_contact"} <= set(validation)
     assert validation["dofs"]["flexion"]["rms"] <= 1.0, validation["dofs"]
+    # the issue-6 limits hold with the small design too (at e8b46fa: AP 0.15 mm, IE 0.14 deg RMS)
+    assert validation["tracking_within_limits"] and validation["secondary_within_limits"], validation["dofs"]
+    assert validation["tf_contact"]["within_limit"], validation["tf_contact"]
