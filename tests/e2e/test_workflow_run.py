@@ -68,31 +68,29 @@ def test_demo_implants_within_limits(workdir):
             assert error["translation_m"] <= 0.5e-3 and error["rotation_deg"] <= 0.5, (name, error)
 
 
-def test_second_run_has_nothing_to_do(repo, workdir):
+def _dry_run(repo, workdir, tmp_path=None, override: str | None = None) -> str:
+    """`snakemake -n` of the quick run's folder (``override``: extra config YAML text); its output."""
+    configs = [str(QUICK)]
+    if override is not None:
+        configs.append(str(tmp_path / "override.yaml"))
+        (tmp_path / "override.yaml").write_text(override)
     run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
-                          "--configfile", str(QUICK)],
-                         capture_output=True, text=True)
-    assert run.returncode == 0
-    assert "Nothing to be done" in run.stdout + run.stderr
+                          "--configfile", *configs], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return run.stdout + run.stderr
+
+
+def test_second_run_has_nothing_to_do(repo, workdir):
+    assert "Nothing to be done" in _dry_run(repo, workdir)
 
 
 def test_editing_a_segment_value_reruns_segment_only(repo, workdir, tmp_path):
-    override = tmp_path / "override.yaml"
-    override.write_text("segment:\n  taubin_iterations: 12\n")
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
-                          "--configfile", str(QUICK), str(override)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr[-2000:]
-    out = run.stdout + run.stderr
+    out = _dry_run(repo, workdir, tmp_path, "segment:\n  taubin_iterations: 12\n")
     assert "segment" in out and "demo_subject" not in out.split("Job stats")[-1]
 
 
 def test_editing_the_demo_knee_extension_step_reruns_that_trial_not_the_demo_ct(repo, workdir, tmp_path):
-    override = tmp_path / "override.yaml"
-    override.write_text("demo:\n  knee_extension_step_deg: 2.5\n")
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(workdir), "-n",
-                          "--configfile", str(QUICK), str(override)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr[-2000:]
-    stats = (run.stdout + run.stderr).split("Job stats")[-1]
+    stats = _dry_run(repo, workdir, tmp_path, "demo:\n  knee_extension_step_deg: 2.5\n").split("Job stats")[-1]
     assert "demo_knee_extension" in stats and "calibrate" in stats
     for upstream in ("demo_subject", "demo_trials", "segment", "knee_assemble"):
         assert upstream not in stats, upstream
