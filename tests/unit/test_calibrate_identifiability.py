@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from kneeflow.calibrate.identifiability import Z_95, parameter_identifiability, sensitivity_jacobian
+from kneeflow.calibrate.identifiability import (MAX_SLOPE_CHANGE, Z_95, one_sided_slopes, parameter_identifiability,
+                                               sensitivity_jacobian, slope_change)
 
 N = 20
 SIGMA = 0.3
@@ -120,3 +121,44 @@ def test_a_parameter_left_at_a_bound_is_not_identifiable_and_if_inert_the_others
     # the same inert b away from its bounds leaves a identifiable (the linear view)
     free = parameter_identifiability(*args, {"a": {"ap": a}, "b": {"ap": b * 1e-6}}, within_sd=2.0).set_index("parameter")
     assert free.loc["a", "identifiable"]
+
+
+def test_one_sided_slopes_and_the_slope_change_of_a_quadratic_response():
+    """m = a d + b d^2 at d = -h, 0, +h: J- = a - b h, J+ = a + b h, slope change b h / a."""
+    a, b, h = np.linspace(1.0, 2.0, N), np.linspace(1.0, 2.0, N) * 5.0, 0.02      # b h / a = 0.1
+    model = lambda d: a * d + b * d * d
+    minus, plus = one_sided_slopes(0.3, model(0.0), [(0.3 - h, model(-h)), (0.3 + h, model(h))])
+    np.testing.assert_allclose(minus, a - b * h)
+    np.testing.assert_allclose(plus, a + b * h)
+    assert slope_change(minus, plus) == pytest.approx(0.1)
+    # a step clipped onto the calibrated value (at a bound) or a failed one: no two sides
+    assert one_sided_slopes(0.3, model(0.0), [(0.3 - h, model(-h)), (0.3, model(0.0))]) is None
+    assert one_sided_slopes(0.3, model(0.0), [(0.3 + h, model(h))]) is None
+    assert slope_change(np.zeros(N), np.zeros(N)) == 0.0                 # no effect either side
+    assert np.isinf(slope_change(np.ones(N), -np.ones(N)))                # the two slopes cancel
+
+
+def test_a_response_that_is_not_linear_over_one_sd_is_not_identifiable():
+    """The FE demo calibration: MCLs' +1 sd run jumped to another equilibrium branch (objective
+    +7.1), which read as a steep slope gave a half-width of 0.0013 of a 0.02 sd."""
+    a = np.ones(N) * 10.0
+    b = np.linspace(-1, 1, N) * 5.0
+    args = (["a", "b"], {"a": 0.0, "b": 0.0}, {"a": 0.01, "b": 0.01}, {"ap": _residual()})
+    jumped = a * 40.0                                     # +1 sd: a jump 40 x the -1 sd side's change
+    jacobians = {"a": {"ap": (a + jumped) / 2.0}, "b": {"ap": b * 10}}
+    linear_view = parameter_identifiability(*args, jacobians, within_sd=2.0).set_index("parameter")
+    assert linear_view["identifiable"].all()              # what the central difference alone says
+    sides = {"a": {"ap": (a, jumped)}, "b": {"ap": (b * 10 * 0.9, b * 10 * 1.1)}}   # b: slope change 0.1
+    table = parameter_identifiability(*args, jacobians, within_sd=2.0, one_sided=sides).set_index("parameter")
+    assert table.loc["a", "slope_change"] == pytest.approx(39.0 / 41.0)
+    assert not table.loc["a", "identifiable"] and "not linear over +-1 sd" in table.loc["a", "note"]
+    assert table.loc["b", "slope_change"] == pytest.approx(0.1) and table.loc["b", "identifiable"]
+    # a bundle slack below the calibrated value: no change on that side, slope change 1
+    slack = parameter_identifiability(*args, jacobians, within_sd=2.0,
+                                      one_sided={"a": {"ap": (np.zeros(N), a * 2)}}).set_index("parameter")
+    assert slack.loc["a", "slope_change"] == pytest.approx(1.0) and 1.0 > MAX_SLOPE_CHANGE
+    assert not slack.loc["a", "identifiable"] and np.isnan(slack.loc["b", "slope_change"])
+    # the threshold is a parameter: a looser one keeps the slack-sided a
+    loose = parameter_identifiability(*args, jacobians, within_sd=2.0, max_slope_change=1.5,
+                                      one_sided={"a": {"ap": (np.zeros(N), a * 2)}}).set_index("parameter")
+    assert loose.loc["a", "identifiable"]

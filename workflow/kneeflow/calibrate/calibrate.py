@@ -27,7 +27,7 @@ import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
-from .identifiability import parameter_identifiability, sensitivity_jacobian
+from .identifiability import one_sided_slopes, parameter_identifiability, sensitivity_jacobian
 from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube,
                      polish, refine, timed_call)
 from .measured import MeasuredKinematics
@@ -228,17 +228,18 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
         column, _, scale = DOFS[d]
         model[d] = np.asarray(calibrated["kinematics"][column], float) * scale
         residuals[d] = model[d] - measured.tibiofemoral[column][frames] * scale
-    jacobians = {}
+    jacobians, one_sided = {}, {}
     for p in parameters:
         # a failed step is left out (one-sided from the other; none when both failed)
         steps = [(jobs[(p.name, s)][0][p.name], ran[(p.name, s)]) for s in (-1.0, 1.0) if not ran[(p.name, s)][1]]
-        per_dof = {}
+        per_dof, sides = {}, {}
         for d in settings.dofs:
             column, _, scale = DOFS[d]
-            per_dof[d] = sensitivity_jacobian(found.values[p.name], model[d],
-                                              [(v, np.asarray(run["kinematics"][column], float) * scale)
-                                               for v, (run, _, _) in steps])
+            runs = [(v, np.asarray(run["kinematics"][column], float) * scale) for v, (run, _, _) in steps]
+            per_dof[d] = sensitivity_jacobian(found.values[p.name], model[d], runs)
+            sides[d] = one_sided_slopes(found.values[p.name], model[d], runs)
         jacobians[p.name] = per_dof if all(v is not None for v in per_dof.values()) else None
+        one_sided[p.name] = sides if all(v is not None for v in sides.values()) else None
     at_bound = {}
     for p in parameters:
         tolerance = 1e-6 * (p.upper - p.lower)
@@ -247,4 +248,5 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
             at_bound[p.name] = "lower" if value <= p.lower + tolerance else "upper"
     return parameter_identifiability([p.name for p in parameters], found.values, {p.name: p.sd for p in parameters},
                                      residuals, jacobians, settings.identifiable_within_sd,
-                                     noise_floor=settings.measurement_noise, at_bound=at_bound)
+                                     noise_floor=settings.measurement_noise, at_bound=at_bound,
+                                     one_sided=one_sided)

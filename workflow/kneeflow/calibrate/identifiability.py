@@ -24,6 +24,16 @@ parameter has no effect there (even alone its half-width exceeds ``within_sd`` s
 slack at its lowest reference strain), the data do not rule out its other values, where it acts
 and would trade off against the others, which the linearisation at the bound cannot see; the
 others are then reported as not identifiable either (conditional on it), not as identifiable.
+
+A parameter whose response is not linear over +-1 sd is not identifiable either: with both steps
+run, the one-sided slopes J- (from -1 sd) and J+ (from +1 sd), whitened by sigma_d and stacked
+over the DOFs, give the slope change ||J+ - J-|| / ||J+ + J-||. For m = a d + b d^2 over a step h
+it is b h / a, the relative error of the linear prediction at 1 sd; above
+:data:`MAX_SLOPE_CHANGE` (the quadratic term more than half the linear one) the linearised
+half-width does not describe the fit. This is what a bundle going slack on one side of the step,
+or a step onto another equilibrium branch (one side's change far larger than the other's, seen
+with finite-element contact), looks like; reading such a step as a steep slope would report a
+narrow half-width the data do not give.
 """
 
 from __future__ import annotations
@@ -32,6 +42,9 @@ import numpy as np
 import pandas as pd
 
 Z_95 = 1.959963984540054     # two-sided 95 % normal quantile
+#: largest slope change ||J+ - J-|| / ||J+ + J-|| over +-1 sd for which the linearisation is used
+#: (module docstring: the quadratic term at most half the linear one)
+MAX_SLOPE_CHANGE = 0.5
 
 
 def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
@@ -48,9 +61,34 @@ def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
     return (points[high][1] - points[low][1]) / (values[high] - values[low])
 
 
+def one_sided_slopes(calibrated_value: float, calibrated: np.ndarray,
+                     steps: list[tuple[float, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(J-, J+): d(model)/d(parameter) (observations,) from the calibrated (value, model) to the
+    step below and to the step above it, for the slope change of the module docstring; None
+    unless ``steps`` [(value, model)] has one step on each side (a failed or clipped step: None)."""
+    value0, model0 = float(calibrated_value), np.asarray(calibrated, float)
+    below = [(v, m) for v, m in steps if m is not None and v < value0 - 1e-12]
+    above = [(v, m) for v, m in steps if m is not None and v > value0 + 1e-12]
+    if not below or not above:
+        return None
+    (v_minus, m_minus), (v_plus, m_plus) = below[0], above[0]
+    return ((model0 - np.asarray(m_minus, float)) / (value0 - float(v_minus)),
+            (np.asarray(m_plus, float) - model0) / (float(v_plus) - value0))
+
+
+def slope_change(minus: np.ndarray, plus: np.ndarray) -> float:
+    """||J+ - J-|| / ||J+ + J-|| (module docstring); 0 when neither step changed anything, inf when
+    the two slopes cancel."""
+    difference, total = float(np.linalg.norm(plus - minus)), float(np.linalg.norm(plus + minus))
+    if difference == 0.0:
+        return 0.0
+    return difference / total if total > 0.0 else np.inf
+
+
 def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, residuals: dict,
                               jacobians: dict, within_sd: float = 1.0, noise_floor: dict | None = None,
-                              at_bound: dict | None = None) -> pd.DataFrame:
+                              at_bound: dict | None = None, one_sided: dict | None = None,
+                              max_slope_change: float = MAX_SLOPE_CHANGE) -> pd.DataFrame:
     """The identifiability table (module docstring).
 
     ``residuals``: DOF -> calibrated model minus measured (frames,), mm or deg; ``jacobians``:
@@ -60,6 +98,9 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF. ``noise_floor``:
     DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d. ``at_bound``:
     parameter -> "lower" or "upper" for those the calibration left at a bound (module docstring).
+    ``one_sided``: parameter -> DOF -> (J-, J+) (:func:`one_sided_slopes`) where both steps ran;
+    a parameter whose slope change exceeds ``max_slope_change`` is not identifiable (the table's
+    ``slope_change`` column; NaN where not both steps ran).
     """
     dofs = list(residuals)
     n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
@@ -85,7 +126,12 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     rows = []
     for name in names:
         row = {"parameter": name, "value": float(values[name]), "prior_sd": float(prior_sd[name]),
-               "within_sd": float(within_sd)}
+               "within_sd": float(within_sd), "slope_change": np.nan}
+        sides = (one_sided or {}).get(name)
+        if sides is not None and all(sides.get(d) is not None for d in dofs):
+            row["slope_change"] = slope_change(
+                np.concatenate([np.asarray(sides[d][0], float) / sigma[d] for d in dofs]),
+                np.concatenate([np.asarray(sides[d][1], float) / sigma[d] for d in dofs]))
         if name not in usable:
             row.update(standard_error=np.inf, standard_error_alone=np.inf, half_width_95=np.inf,
                        strongest_correlation=np.nan, correlated_with="", identifiable=False,
@@ -111,6 +157,12 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
                    strongest_correlation=corr, correlated_with=partner,
                    identifiable=bool(half <= within_sd * float(prior_sd[name])),
                    note="its effect is a combination of the others' (or none)" if unseen[j] else "")
+        if row["slope_change"] > max_slope_change:
+            row["identifiable"] = False
+            row["note"] = "; ".join(filter(None, [row["note"], (
+                f"its -1 sd and +1 sd runs disagree (slope change {row['slope_change']:.2f} > {max_slope_change}): "
+                "not linear over +-1 sd (a bundle going slack, or another equilibrium branch), so the "
+                "half-width does not hold")]))
         rows.append(row)
     bounded = {name: side for name, side in (at_bound or {}).items() if name in names}
     by_name = {row["parameter"]: row for row in rows}

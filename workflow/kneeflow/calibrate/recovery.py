@@ -80,6 +80,9 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
             "standard_error_alone": float(row["standard_error_alone"]),
             "strongest_correlation": None if pd.isna(row["strongest_correlation"]) else float(row["strongest_correlation"]),
             "correlated_with": "" if pd.isna(row["correlated_with"]) else str(row["correlated_with"]),
+            "slope_change": (float(row["slope_change"]) if "slope_change" in row.index and not pd.isna(row["slope_change"])
+                             else None),
+            "note": "" if "note" not in row.index or pd.isna(row["note"]) else str(row["note"]),
             "objective_rise_at_1sd": [float(x) for x in moved["delta_objective"]], "sd": float(entry["sd"]),
             "recovered": None if error is None else bool(abs(error) <= tolerance),
             "error_within_half_width": None if error is None else bool(abs(error) <= float(row["half_width_95"])),
@@ -101,7 +104,8 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
                                  f"{within if within is not None else 'calibration.identifiable_within_sd'} x "
                                  "the parameter's sd (identifiability.csv); a parameter left at a bound is not "
                                  "identifiable, and where it has no effect there neither are the others "
-                                 "(conditional on it)"),
+                                 "(conditional on it); nor is one whose -1 sd and +1 sd slopes differ by more "
+                                 "than half their mean (slope_change: not linear over +-1 sd)"),
     }
 
 
