@@ -51,7 +51,11 @@ def test_calibrate_writes_every_file(lenhart, tmp_path):
     assert list(identifiability["parameter"]) == ["ACLam.reference_strain"]
     row = identifiability.iloc[0]
     assert row["standard_error"] > 0 and row["half_width_95"] == pytest.approx(1.959964 * row["standard_error"], rel=1e-5)
-    assert bool(row["identifiable"]) == bool(row["half_width_95"] <= row["prior_sd"])
+    # the rules of kneeflow.calibrate.identifiability: half-width within 1 sd, linear over +-1 sd
+    # (slope_change NaN where a step was clipped), not left at a bound
+    linear = not row["slope_change"] > 0.5
+    at_bound = "bound" in str(row["note"])
+    assert bool(row["identifiable"]) == bool(row["half_width_95"] <= row["prior_sd"] and linear and not at_bound)
     assert qc["identifiable"] + qc["not_identifiable"] == ["ACLam.reference_strain"]
     kin = pd.read_csv(out / "kinematics.csv")
     assert {"measured_tf_anterior_translation_m", "initial_tf_anterior_translation_m",
