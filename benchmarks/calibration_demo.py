@@ -64,7 +64,8 @@ def main(argv=None) -> int:
         figures["failed"] = qc["failed"]
         figures["initial"] = qc["initial"]
         figures["best_objective"] = qc["best_objective"]
-        recovery = write_recovery(out / "calibrated.yaml", out / "sensitivity.csv", out / "identifiability.csv", TRUTH, out / "validation.json")
+        recovery = write_recovery(out / "calibrated.yaml", out / "sensitivity.csv", out / "identifiability.csv", TRUTH,
+                                  out / "validation.json", combinations_csv=out / "identifiable_combinations.csv")
         figures["recovery"] = {k: v for k, v in recovery.items() if k != "provenance"}
     spec = knee_spec_from_config(KNEE, section, None)
     knee = spec.build()

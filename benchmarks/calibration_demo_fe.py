@@ -82,7 +82,8 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - start
     recovery = write_recovery(work / "calibration" / "calibrated.yaml", work / "calibration" / "sensitivity.csv",
                               work / "calibration" / "identifiability.csv", work / "truth.json",
-                              work / "calibration" / "validation.json")
+                              work / "calibration" / "validation.json",
+                              combinations_csv=work / "calibration" / "identifiable_combinations.csv")
     phases = _phase_walls(work / "calibration" / "doe.csv")
     figures = {
         "truth": {"contact": CONTACT, "ef": EF, "fe": TRUTH_FE, "frames": truth["trial"]["frames"],

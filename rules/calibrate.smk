@@ -71,6 +71,7 @@ rule calibrate:
         calibrated="results/{subject}/calibration/calibrated.yaml",
         sensitivity="results/{subject}/calibration/sensitivity.csv",
         identifiability="results/{subject}/calibration/identifiability.csv",
+        combinations="results/{subject}/calibration/identifiable_combinations.csv",
         kinematics="results/{subject}/calibration/kinematics.csv",
         qc=report("results/{subject}/calibration/qc.json", category="Calibration",
                   caption="../workflow/report/calibration_qc.rst"),

@@ -96,7 +96,7 @@ def all_targets():
         if "calibration_trial" in SUBJECTS[sid]:
             targets += expand("results/{subject}/calibration/{name}", subject=sid,
                               name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
-                                    "kinematics.csv", "qc.json"])
+                                    "identifiable_combinations.csv", "kinematics.csv", "qc.json"])
             if sid == "demo" and SUBJECTS[sid]["calibration_trial"] == DEMO_KNEE_EXTENSION:
                 targets.append("results/demo/calibration/validation.json")
         if "prediction_trial" in SUBJECTS[sid]:

@@ -80,6 +80,7 @@ rule demo_calibration_validation:
         calibrated="results/demo/calibration/calibrated.yaml",
         sensitivity="results/demo/calibration/sensitivity.csv",
         identifiability="results/demo/calibration/identifiability.csv",
+        combinations="results/demo/calibration/identifiable_combinations.csv",
         truth="resources/demo/truth/ligament_properties.json",
     output:
         report("results/demo/calibration/validation.json", category="Calibration",

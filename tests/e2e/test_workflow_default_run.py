@@ -54,6 +54,14 @@ def test_demo_calibration_identifies_and_recovers_a_reference_strain(workdir):
     assert validation["identifiable_recovered"], {k: validation["parameters"][k] for k in validation["identifiable"]}
 
 
+def test_demo_calibration_identifies_and_recovers_parameter_combinations(workdir):
+    """Where single reference strains trade off (the PCL pair), the trial still identifies
+    combinations of them: at least one, and each identifiable one within 0.02 of the truth's."""
+    validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
+    assert validation["identifiable_combinations"], validation["combinations"]
+    assert validation["identifiable_combinations_recovered"], validation["combinations"]
+
+
 def test_demo_lunge_prediction_against_the_truth(workdir):
     """Issue 6 on the demo, in the default run: the lunge predicted by the calibrated knee under
     the musculoskeletal stage's loads (PID quadriceps and rotation), against the truth knee's lunge:

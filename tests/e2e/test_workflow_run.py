@@ -149,16 +149,21 @@ def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
     import pandas as pd
 
     out = workdir / "results" / "demo" / "calibration"
-    for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv", "kinematics.csv", "qc.json"):
+    for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
+                 "identifiable_combinations.csv", "kinematics.csv", "qc.json"):
         assert (out / name).is_file(), name
     qc = json.loads((out / "qc.json").read_text())
     assert qc["best_objective"] < qc["initial"]["objective"], qc
+    combos = pd.read_csv(out / "identifiable_combinations.csv")
+    assert len(combos) == 5 and list(combos["combination"]) == [1, 2, 3, 4, 5]
+    assert combos["half_width_95_sd"].is_monotonic_increasing
     phases = list(pd.read_csv(out / "doe.csv")["phase"])
     assert phases.count("design") == 16 and phases.count("refinement") == 4
     assert 0 < phases.count("polish") <= 1 + 1 * 7
     validation = json.loads((out / "validation.json").read_text())
     assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
     assert set(validation["fit"]) == {"ap", "ie"}
+    assert [c["combination"] for c in validation["combinations"]] == [1, 2, 3, 4, 5]
 
 
 def test_demo_lunge_prediction_runs_through(workdir):

@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from kneeflow.calibrate.identifiability import (MAX_SLOPE_CHANGE, Z_95, one_sided_slopes, parameter_identifiability,
-                                               sensitivity_jacobian, slope_change)
+from kneeflow.calibrate.identifiability import (MAX_SLOPE_CHANGE, Z_95, fisher_information, identifiable_combinations,
+                                               one_sided_slopes, parameter_identifiability, sensitivity_jacobian,
+                                               slope_change)
 
 N = 20
 SIGMA = 0.3
@@ -162,3 +163,50 @@ def test_a_response_that_is_not_linear_over_one_sd_is_not_identifiable():
     loose = parameter_identifiability(*args, jacobians, within_sd=2.0, max_slope_change=1.5,
                                       one_sided={"a": {"ap": (np.zeros(N), a * 2)}}).set_index("parameter")
     assert loose.loc["a", "identifiable"]
+
+
+def _combinations(names, sd, residuals, jacobians, **kwargs):
+    values = {n: 0.0 for n in names}
+    table = parameter_identifiability(names, values, sd, residuals, jacobians, **kwargs)
+    usable, fisher, _ = fisher_information(names, residuals, jacobians, kwargs.get("noise_floor"))
+    return table.set_index("parameter"), identifiable_combinations(table, usable, fisher)
+
+
+def test_two_parameters_with_one_effect_identify_their_sum_not_each():
+    """The demo's PCL pair: each alone well seen, together only their sum. Columns a and a: in sd
+    units the information is (sd |a| / sigma)^2 [[1, 1], [1, 1]], its stiff direction (1, 1) / sqrt 2
+    with half-width 1.96 sigma / (sqrt 2 sd |a|), its sloppy one unseen."""
+    a = np.linspace(0.5, 1.5, N) * 20.0
+    b = a * (1.0 + 1e-7 * np.arange(N))
+    table, combos = _combinations(["a", "b"], {"a": 0.02, "b": 0.02}, {"ap": _residual()},
+                                  {"a": {"ap": a}, "b": {"ap": b}})
+    assert not table["identifiable"].any()                        # each alone: not identifiable
+    stiff = combos.iloc[0]
+    assert stiff["combination"] == 1 and stiff["identifiable"] and stiff["note"] == ""
+    np.testing.assert_allclose([stiff["a"], stiff["b"]], [2 ** -0.5, 2 ** -0.5], atol=1e-6)
+    assert stiff["half_width_95_sd"] == pytest.approx(Z_95 * SIGMA / (np.sqrt(2) * 0.02 * np.linalg.norm(a)), rel=1e-5)
+    sloppy = combos.iloc[1]
+    assert not sloppy["identifiable"] and sloppy["half_width_95_sd"] > 100
+    assert abs(sloppy["a"] + sloppy["b"]) < 1e-6                   # the difference
+    # orthogonal effects: the combinations are the parameters themselves
+    _, plain = _combinations(["a", "c"], {"a": 0.02, "c": 0.02}, {"ap": _residual()},
+                             {"a": {"ap": np.ones(N) * 10.0}, "c": {"ap": np.linspace(-1, 1, N) * 5.0}})
+    np.testing.assert_allclose(np.abs(plain[["a", "c"]].to_numpy()), np.eye(2), atol=1e-12)
+
+
+def test_a_combination_weighing_a_bounded_or_nonlinear_parameter_is_not_identifiable():
+    a = np.linspace(0.5, 1.5, N) * 20.0
+    b = np.linspace(-1, 1, N) * 20.0
+    args = (["a", "b"], {"a": 0.02, "b": 0.02}, {"ap": _residual()}, {"a": {"ap": a}, "b": {"ap": b}})
+    _, free = _combinations(*args)
+    assert free["identifiable"].all()
+    _, bounded = _combinations(*args, at_bound={"b": "upper"})
+    weighs_b = bounded["b"].abs() >= 0.1
+    assert not bounded.loc[weighs_b, "identifiable"].any() and bounded.loc[~weighs_b, "identifiable"].all()
+    assert bounded.loc[weighs_b, "note"].str.contains("b \\(at its bound\\)").all()
+    _, curved = _combinations(*args, one_sided={"b": {"ap": (np.zeros(N), b * 2)}})
+    assert curved.loc[curved["b"].abs() >= 0.1, "note"].str.contains("not linear").all()
+    # an inert parameter at a bound: every combination conditional on it
+    _, inert = _combinations(["a", "c"], {"a": 0.02, "c": 0.02}, {"ap": _residual()},
+                             {"a": {"ap": a}, "c": {"ap": b * 1e-6}}, at_bound={"c": "lower"})
+    assert not inert["identifiable"].any() and inert["note"].str.contains("conditional on c").all()

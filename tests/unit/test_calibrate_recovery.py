@@ -83,3 +83,31 @@ def test_contact_models_per_pair():
         contact_models({"tf_contact": "fe"}, pairs)
     with pytest.raises(InputError, match="'ef', 'fe' or 'none'"):
         contact_models("abaqus", pairs)
+
+
+def test_identifiable_combinations_are_recovered_against_the_truth_in_sd():
+    """Combination 1 = 0.6 PCLal/sd + 0.8 LCL/sd: errors +0.005 and -0.005 give -0.05 sd, i.e.
+    -0.001 in reference strain (x the largest sd it weighs, 0.02): recovered. Combination 2 is not
+    identifiable and does not count; a combination naming an unknown parameter is an error."""
+    sens = _sensitivity([["PCLal.reference_strain", 1, 0.035, "ok", 0.5]])
+    ident = _identifiability([["PCLal.reference_strain", False, 0.03, 0.015, 0.003, -0.9, "LCL.reference_strain"],
+                              ["LCL.reference_strain", False, 0.05, 0.025, 0.004, -0.9, "PCLal.reference_strain"],
+                              ["LCL.stiffness", False, np.inf, np.inf, np.inf, np.nan, np.nan]])
+    combos = pd.DataFrame([[1, 0.5, True, "", 0.6, 0.8, 0.0], [2, 3.0, False, "", 0.8, -0.6, 0.0],
+                           [3, 0.2, False, "weighs LCL.stiffness (at its bound)", 0.0, 0.0, 1.0]],
+                          columns=["combination", "half_width_95_sd", "identifiable", "note",
+                                   "PCLal.reference_strain", "LCL.reference_strain", "LCL.stiffness"])
+    out = calibration_recovery(_calibrated(0.015, 0.085, 0.3, 0.3), sens, ident, TRUTH, combinations=combos)
+    assert out["identifiable"] == [] and out["identifiable_recovered"] is None
+    first, second, third = out["combinations"]
+    assert first["error_sd"] == pytest.approx(-0.05) and first["error"] == pytest.approx(-0.001)
+    assert first["recovered"] and first["error_within_half_width"]
+    assert second["error_sd"] == pytest.approx(0.35) and not second["identifiable"]
+    assert third["error_sd"] == pytest.approx(0.0) and "at its bound" in third["note"]
+    assert out["identifiable_combinations"] == [1] and out["identifiable_combinations_recovered"] is True
+    far = calibration_recovery(_calibrated(0.015, 0.05, 0.3, 0.3), sens, ident, TRUTH, combinations=combos)
+    assert far["combinations"][0]["error"] == pytest.approx(-0.029) and far["identifiable_combinations_recovered"] is False
+    assert calibration_recovery(_calibrated(0.015, 0.085, 0.3, 0.3), sens, ident, TRUTH)["combinations"] == []
+    with pytest.raises(InputError, match="MCLs"):
+        calibration_recovery(_calibrated(0.015, 0.085, 0.3, 0.3), sens, ident, TRUTH,
+                             combinations=combos.rename(columns={"LCL.stiffness": "MCLs.stiffness"}))

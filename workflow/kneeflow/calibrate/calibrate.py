@@ -27,7 +27,8 @@ import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
-from .identifiability import one_sided_slopes, parameter_identifiability, sensitivity_jacobian
+from .identifiability import (fisher_information, identifiable_combinations, one_sided_slopes, parameter_identifiability,
+                              sensitivity_jacobian)
 from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube,
                      polish, refine, timed_call)
 from .measured import MeasuredKinematics
@@ -77,6 +78,7 @@ class CalibrationResult:
     kinematics: pd.DataFrame
     history: list[float]
     identifiability: pd.DataFrame | None = None
+    combinations: pd.DataFrame | None = None        # identifiable parameter combinations (.identifiability)
 
 
 def _peaks(knee, result) -> dict:
@@ -197,7 +199,7 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
             row.update({f"delta_{k}": v - calibrated["peaks"][k] for k, v in run["peaks"].items()})
             rows.append(row)
     sensitivity = pd.DataFrame(rows)
-    identifiability = _identifiability(parameters, found, calibrated, ran, jobs, measured, settings)
+    identifiability, combinations = _identifiability(parameters, found, calibrated, ran, jobs, measured, settings)
 
     # kinematics: measured, initial, calibrated, ACL- and PCL-deficient
     frames = np.arange(measured.n_frames) if settings.frames is None else np.asarray(settings.frames)
@@ -215,13 +217,14 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
             table[f"{label}_tf_{column}"] = values
     history = list(np.minimum.accumulate([float(e.result["objective"]) if e.ok else np.inf for e in evaluations]))
     return CalibrationResult(parameters, evaluations, found, dict(initial["error"]), sensitivity,
-                             pd.DataFrame(table), history, identifiability)
+                             pd.DataFrame(table), history, identifiability, combinations)
 
 
 def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict, jobs: dict,
-                     measured: MeasuredKinematics, settings: CalibrationSettings) -> pd.DataFrame:
-    """The linearised identifiability of the parameters (:mod:`.identifiability`) from the
-    calibrated run and the +-1 sd runs, over the objective's DOFs (mm, deg)."""
+                     measured: MeasuredKinematics, settings: CalibrationSettings) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The linearised identifiability of the parameters and of their combinations
+    (:mod:`.identifiability`) from the calibrated run and the +-1 sd runs, over the objective's
+    DOFs (mm, deg)."""
     frames = np.arange(measured.n_frames) if settings.frames is None else np.asarray(settings.frames)
     residuals, model = {}, {}
     for d in settings.dofs:
@@ -246,7 +249,10 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
         value = float(found.values[p.name])
         if value <= p.lower + tolerance or value >= p.upper - tolerance:
             at_bound[p.name] = "lower" if value <= p.lower + tolerance else "upper"
-    return parameter_identifiability([p.name for p in parameters], found.values, {p.name: p.sd for p in parameters},
-                                     residuals, jacobians, settings.identifiable_within_sd,
-                                     noise_floor=settings.measurement_noise, at_bound=at_bound,
-                                     one_sided=one_sided)
+    names = [p.name for p in parameters]
+    table = parameter_identifiability(names, found.values, {p.name: p.sd for p in parameters},
+                                      residuals, jacobians, settings.identifiable_within_sd,
+                                      noise_floor=settings.measurement_noise, at_bound=at_bound,
+                                      one_sided=one_sided)
+    usable, fisher, _ = fisher_information(names, residuals, jacobians, settings.measurement_noise)
+    return table, identifiable_combinations(table, usable, fisher)

@@ -34,6 +34,15 @@ half-width does not describe the fit. This is what a bundle going slack on one s
 or a step onto another equilibrium branch (one side's change far larger than the other's, seen
 with finite-element contact), looks like; reading such a step as a steep slope would report a
 narrow half-width the data do not give.
+
+Where parameters trade off, the data may still fix *combinations* of them (:func:`identifiable_combinations`):
+in units of each parameter's sd (z_j = theta_j / sd_j) the information is D F D (D = diag(sd)), and
+its eigenvectors v_k are the directions the data see, each known to a 95 % half-width of
+1.96 / sqrt(lambda_k) sd (the "stiff" and "sloppy" directions of Gutenkunst et al. 2007, PLoS
+Comput Biol 3:e189; the same eigen-analysis underlies the collinearity index of Brun et al.
+2001, Water Resour Res 37:1015). A combination z . v_k is identifiable when that half-width is at
+most ``within_sd``, unless it weighs (|v_kj| >= :data:`COMBINATION_WEIGHT`) a parameter that is at a
+bound or not linear over +-1 sd, or a parameter at a bound has no effect (as for the parameters).
 """
 
 from __future__ import annotations
@@ -45,6 +54,8 @@ Z_95 = 1.959963984540054     # two-sided 95 % normal quantile
 #: largest slope change ||J+ - J-|| / ||J+ + J-|| over +-1 sd for which the linearisation is used
 #: (module docstring: the quadratic term at most half the linear one)
 MAX_SLOPE_CHANGE = 0.5
+#: a combination "weighs" a parameter whose coefficient is at least this (unit-norm combinations)
+COMBINATION_WEIGHT = 0.1
 
 
 def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
@@ -85,6 +96,24 @@ def slope_change(minus: np.ndarray, plus: np.ndarray) -> float:
     return difference / total if total > 0.0 else np.inf
 
 
+def fisher_information(names: list[str], residuals: dict, jacobians: dict,
+                       noise_floor: dict | None = None) -> tuple[list[str], np.ndarray, dict]:
+    """(usable parameters, Fisher information F over them, sigma_d per DOF) of the module
+    docstring; ``residuals``, ``jacobians`` and ``noise_floor`` as :func:`parameter_identifiability`'s.
+    A parameter is usable when it has a Jacobian for every DOF."""
+    dofs = list(residuals)
+    n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
+    usable = [p for p in names if jacobians.get(p) is not None and all(jacobians[p].get(d) is not None for d in dofs)]
+    dof_factor = max(1.0 - len(usable) / n_obs, 1.0 / n_obs) if n_obs else 1.0
+    floor = noise_floor or {}
+    sigma = {d: max(float(np.sqrt(np.mean(np.square(residuals[d])) / dof_factor)), float(floor.get(d, 0.0)), 1e-12)
+             for d in dofs}
+    if not usable:
+        return usable, np.zeros((0, 0)), sigma
+    J = np.vstack([np.column_stack([np.asarray(jacobians[q][d], float) for q in usable]) / sigma[d] for d in dofs])
+    return usable, J.T @ J, sigma
+
+
 def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, residuals: dict,
                               jacobians: dict, within_sd: float = 1.0, noise_floor: dict | None = None,
                               at_bound: dict | None = None, one_sided: dict | None = None,
@@ -103,17 +132,9 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     ``slope_change`` column; NaN where not both steps ran).
     """
     dofs = list(residuals)
-    n_obs = sum(len(np.asarray(residuals[d])) for d in dofs)
-    usable = [p for p in names if jacobians.get(p) is not None and all(jacobians[p].get(d) is not None for d in dofs)]
+    usable, F, sigma = fisher_information(names, residuals, jacobians, noise_floor)
     p = len(usable)
-    dof_factor = max(1.0 - p / n_obs, 1.0 / n_obs) if n_obs else 1.0
-    floor = noise_floor or {}
-    sigma = {d: max(float(np.sqrt(np.mean(np.square(residuals[d])) / dof_factor)), float(floor.get(d, 0.0)), 1e-12)
-             for d in dofs}
     if p:
-        J = np.vstack([np.column_stack([np.asarray(jacobians[q][d], float) for q in usable]) / sigma[d]
-                       for d in dofs])
-        F = J.T @ J
         # null directions of F (combinations the data do not see); a parameter with a component
         # along one has an infinite variance, the others the pseudo-inverse's
         values_, vectors = np.linalg.eigh(F)
@@ -126,7 +147,7 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     rows = []
     for name in names:
         row = {"parameter": name, "value": float(values[name]), "prior_sd": float(prior_sd[name]),
-               "within_sd": float(within_sd), "slope_change": np.nan}
+               "within_sd": float(within_sd), "slope_change": np.nan, "at_bound": ""}
         sides = (one_sided or {}).get(name)
         if sides is not None and all(sides.get(d) is not None for d in dofs):
             row["slope_change"] = slope_change(
@@ -169,6 +190,7 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     for name, side in bounded.items():
         row = by_name[name]
         row["identifiable"] = False
+        row["at_bound"] = side
         row["note"] = "; ".join(filter(None, [row["note"], f"at its {side} bound: the estimate is the bound, "
                                                            "not a minimum of the fit"]))
     # a bounded parameter without effect even alone: the others hold only if it stays there
@@ -182,4 +204,39 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
                                                                    "no effect there): not shown identifiable"]))
     table = pd.DataFrame(rows)
     table.attrs["residual_sd"] = sigma
+    table.attrs["conditional_on"] = inert
     return table
+
+
+def identifiable_combinations(table: pd.DataFrame, usable: list[str], fisher: np.ndarray,
+                              max_slope_change: float = MAX_SLOPE_CHANGE) -> pd.DataFrame:
+    """The parameter combinations the data identify (module docstring), from the
+    :func:`parameter_identifiability` ``table`` and the :func:`fisher_information` (``usable``,
+    ``fisher``) it was computed from. One row per eigen-direction, best determined first:
+    ``combination`` (1, 2, ...), ``half_width_95_sd`` (in units of the parameters' sd),
+    ``identifiable``, ``note``, and one column per usable parameter with its coefficient on
+    theta_j / sd_j (unit norm; the largest coefficient positive)."""
+    rows = table.set_index("parameter")
+    columns = ["combination", "half_width_95_sd", "identifiable", "note", *usable]
+    if not usable:
+        return pd.DataFrame(columns=columns)
+    within = float(rows["within_sd"].iloc[0])
+    sd = np.array([float(rows.loc[q, "prior_sd"]) for q in usable])
+    values, vectors = np.linalg.eigh(fisher * np.outer(sd, sd))
+    unreliable = {q: ("at its bound" if rows.loc[q, "at_bound"] else "not linear over +-1 sd")
+                  for q in usable if rows.loc[q, "at_bound"] or rows.loc[q, "slope_change"] > max_slope_change}
+    conditional = list(table.attrs.get("conditional_on", []))
+    out = []
+    for k in np.argsort(-values):
+        v = vectors[:, k] * np.sign(vectors[np.argmax(np.abs(vectors[:, k])), k])
+        half = float(Z_95 / np.sqrt(values[k])) if values[k] > 1e-12 * max(values.max(), 1e-300) else np.inf
+        weighed = [f"{q} ({why})" for q, why in unreliable.items() if abs(v[usable.index(q)]) >= COMBINATION_WEIGHT]
+        notes = []
+        if weighed:
+            notes.append(f"weighs {', '.join(weighed)}")
+        if conditional:
+            notes.append(f"conditional on {', '.join(conditional)} (at a bound, no effect there)")
+        out.append({"combination": len(out) + 1, "half_width_95_sd": half,
+                    "identifiable": bool(half <= within and not notes), "note": "; ".join(notes),
+                    **{q: float(c) for q, c in zip(usable, v)}})
+    return pd.DataFrame(out, columns=columns)

@@ -13,7 +13,11 @@ noise), :func:`calibration_recovery` reports
   parameters should be recovered within ``tolerance``; the others are reported as not
   identifiable, with their errors, and do not count against the recovery. The objective's rise
   at +-1 sd (``sensitivity.csv``) is reported beside it: a one-at-a-time view that misses
-  parameters trading off against each other (the demo's PCLal and LCL).
+  parameters trading off against each other (the demo's PCLal and LCL);
+* per parameter combination (``identifiable_combinations.csv``, where given): the error of the
+  combination sum_j v_j theta_j / sd_j against the truth's, in sd, and whether an identifiable
+  combination is recovered within ``tolerance`` (in the units of its parameters: the error in sd
+  times the largest sd among the parameters it weighs).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import yaml
 
 from ..errors import InputError
 from ..provenance import provenance, write_json
+from .identifiability import COMBINATION_WEIGHT
 from .trial import DOFS
 
 
@@ -52,8 +57,42 @@ def _true_value(name: str, entry: dict, truth: dict):
     return 0.0                                  # attachment offsets: the truth is not moved
 
 
+def combination_recovery(calibrated: dict, combinations: pd.DataFrame, truth: dict, tolerance: float = 0.02) -> list[dict]:
+    """Per row of ``identifiable_combinations.csv``: its coefficients, half-width, whether it is
+    identifiable, and its error against the truth (module docstring; None where a parameter it
+    involves has no known true value)."""
+    meta = {"combination", "half_width_95_sd", "identifiable", "note"}
+    out = []
+    for _, row in combinations.iterrows():
+        coefficients = {name: float(row[name]) for name in combinations.columns if name not in meta}
+        unknown = [name for name in coefficients if name not in calibrated["parameters"]]
+        if unknown:
+            raise InputError(None, f"identifiable_combinations.csv: {unknown[0]}", "a calibrated parameter", "unknown")
+        error_sd = 0.0
+        for name, c in coefficients.items():
+            entry = calibrated["parameters"][name]
+            true = _true_value(name, entry, truth)
+            if true is None and abs(c) >= 1e-6:
+                error_sd = None
+                break
+            if true is not None:
+                error_sd += c * (float(entry["value"]) - true) / float(entry["sd"])
+        weighed = [name for name, c in coefficients.items() if abs(c) >= COMBINATION_WEIGHT]
+        scale = max(float(calibrated["parameters"][name]["sd"]) for name in weighed) if weighed else 0.0
+        half = float(row["half_width_95_sd"])
+        out.append({"combination": int(row["combination"]), "coefficients": coefficients,
+                    "half_width_95_sd": half, "identifiable": bool(row["identifiable"]),
+                    "note": "" if pd.isna(row["note"]) else str(row["note"]),
+                    "error_sd": error_sd,
+                    "error": None if error_sd is None else error_sd * scale,
+                    "recovered": None if error_sd is None else bool(abs(error_sd) * scale <= tolerance),
+                    "error_within_half_width": None if error_sd is None else bool(abs(error_sd) <= half)})
+    return out
+
+
 def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiability: pd.DataFrame, truth: dict,
-                         tolerance: float = 0.02, rms_limit: float = 1.2) -> dict:
+                         tolerance: float = 0.02, rms_limit: float = 1.2,
+                         combinations: pd.DataFrame | None = None) -> dict:
     """The recovery summary (see the module docstring)."""
     noise = truth["trial"]["noise"]
     sigma = {d: (noise["rotation_deg"] if DOFS[d][1] == "deg" else noise["translation_mm"]) for d in calibrated["dofs"]}
@@ -89,6 +128,8 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
         }
     identified = {k: v for k, v in parameters.items() if v["identifiable"] and v["error"] is not None}
     within = float(identifiability["within_sd"].iloc[0]) if "within_sd" in identifiability.columns else None
+    combined = combination_recovery(calibrated, combinations, truth, tolerance) if combinations is not None else []
+    identified_combinations = [c for c in combined if c["identifiable"] and c["error"] is not None]
     return {
         "fit": fit,
         "fit_within_limit": all(v["within_limit"] for v in fit.values()),
@@ -97,6 +138,10 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
         "identifiable": sorted(identified),
         "not_identifiable": sorted(set(parameters) - set(identified)),
         "identifiable_recovered": all(v["recovered"] for v in identified.values()) if identified else None,
+        "combinations": combined,
+        "identifiable_combinations": [c["combination"] for c in identified_combinations],
+        "identifiable_combinations_recovered": (all(c["recovered"] for c in identified_combinations)
+                                                if identified_combinations else None),
         "tolerance": tolerance,
         "identifiability_rule": ("the calibration's linearised 95 % half-width (Fisher information of the "
                                  "+-1 sd runs, residual noise from the fit or calibration.measurement_noise, "
@@ -105,26 +150,38 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
                                  "the parameter's sd (identifiability.csv); a parameter left at a bound is not "
                                  "identifiable, and where it has no effect there neither are the others "
                                  "(conditional on it); nor is one whose -1 sd and +1 sd slopes differ by more "
-                                 "than half their mean (slope_change: not linear over +-1 sd)"),
+                                 "than half their mean (slope_change: not linear over +-1 sd); a combination "
+                                 "(identifiable_combinations.csv: an eigen-direction of the information in "
+                                 "units of sd) likewise, with its half-width in sd"),
     }
 
 
 def write_recovery(calibrated_yaml, sensitivity_csv, identifiability_csv, truth_json, out_json,
-                   tolerance: float = 0.02) -> dict:
-    """Read the four files, write the summary (with provenance) to ``out_json``; return it."""
+                   tolerance: float = 0.02, combinations_csv=None) -> dict:
+    """Read the four files (five with ``combinations_csv``, the calibration's
+    ``identifiable_combinations.csv``), write the summary (with provenance) to ``out_json``;
+    return it."""
     calibrated = _read(calibrated_yaml, "calibrated parameters")
     sensitivity = _read(sensitivity_csv, "sensitivity table")
     identifiability = _read(identifiability_csv, "identifiability table")
     truth = _read(truth_json, "true ligament properties")
+    combinations = None
+    if combinations_csv is not None:
+        combinations = _read(combinations_csv, "identifiable combinations table")
+        for column in ("combination", "half_width_95_sd", "identifiable"):
+            if column not in combinations.columns:
+                raise InputError(combinations_csv, column, "the calibration's identifiable_combinations.csv column",
+                                 "missing")
     for key in ("parameters", "rms", "dofs"):
         if key not in (calibrated or {}):
             raise InputError(calibrated_yaml, key, "the calibration's calibrated.yaml", "missing")
     for column in ("parameter", "identifiable", "half_width_95"):
         if column not in identifiability.columns:
             raise InputError(identifiability_csv, column, "the calibration's identifiability.csv column", "missing")
-    summary = calibration_recovery(calibrated, sensitivity, identifiability, truth, tolerance)
+    summary = calibration_recovery(calibrated, sensitivity, identifiability, truth, tolerance,
+                                   combinations=combinations)
     summary["provenance"] = provenance({"tolerance": tolerance}, {
         "calibrated": calibrated_yaml, "sensitivity": sensitivity_csv, "identifiability": identifiability_csv,
-        "truth": truth_json})
+        **({"combinations": combinations_csv} if combinations_csv is not None else {}), "truth": truth_json})
     write_json(out_json, summary)
     return summary

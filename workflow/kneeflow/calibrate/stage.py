@@ -5,6 +5,8 @@
 * ``calibrated.yaml``: the best parameters with provenance (bounds, objective, RMS, evaluations);
 * ``identifiability.csv``: linearised standard errors, correlations and identifiability of the
   parameters (:mod:`kneeflow.calibrate.identifiability`);
+* ``identifiable_combinations.csv``: the parameter combinations the data identify (eigen-directions
+  of the information in units of the parameters' sd), with their half-widths;
 * ``sensitivity.csv``: the change of each DOF's RMS and of peak contact and bundle forces at +-1 sd
   of each parameter;
 * ``kinematics.csv``: measured, initial (model values), calibrated, ACL- and PCL-deficient
@@ -216,6 +218,7 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
           "identifiable": [r.parameter for r in result.identifiability.itertuples() if r.identifiable],
           "not_identifiable": [r.parameter for r in result.identifiability.itertuples() if not r.identifiable],
           "residual_sd": result.identifiability.attrs.get("residual_sd"),
+          "identifiable_combinations": int(result.combinations["identifiable"].sum()),
           "design_wall_s_sum": float(sum(e.wall_s for e in result.evaluations if e.phase == "design")),
           "settings": to_jsonable({k: getattr(settings, k) for k in settings.__dataclass_fields__}),
           "provenance": calibrated["provenance"]}
@@ -224,6 +227,7 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
         (tmp / "calibrated.yaml").write_text(yaml.safe_dump(to_jsonable(calibrated), sort_keys=False))
         result.sensitivity.to_csv(tmp / "sensitivity.csv", index=False, float_format="%.6g")
         result.identifiability.to_csv(tmp / "identifiability.csv", index=False, float_format="%.6g")
+        result.combinations.to_csv(tmp / "identifiable_combinations.csv", index=False, float_format="%.6g")
         result.kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         write_json(tmp / "qc.json", qc)
     return qc
