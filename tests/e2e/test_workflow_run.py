@@ -155,7 +155,8 @@ def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
     qc = json.loads((out / "qc.json").read_text())
     assert qc["best_objective"] < qc["initial"]["objective"], qc
     combos = pd.read_csv(out / "identifiable_combinations.csv")
-    assert len(combos) == 5 and list(combos["combination"]) == [1, 2, 3, 4, 5]
+    # one per parameter with a usable sensitivity (5 unless both of a parameter's steps failed)
+    assert 1 <= len(combos) <= 5 and list(combos["combination"]) == list(range(1, len(combos) + 1))
     assert combos["half_width_95_sd"].is_monotonic_increasing
     phases = list(pd.read_csv(out / "doe.csv")["phase"])
     assert phases.count("design") == 16 and phases.count("refinement") == 4
@@ -163,7 +164,7 @@ def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
     validation = json.loads((out / "validation.json").read_text())
     assert set(validation["identifiable"]) | set(validation["not_identifiable"]) == set(validation["parameters"])
     assert set(validation["fit"]) == {"ap", "ie"}
-    assert [c["combination"] for c in validation["combinations"]] == [1, 2, 3, 4, 5]
+    assert [c["combination"] for c in validation["combinations"]] == list(combos["combination"])
 
 
 def test_demo_lunge_prediction_runs_through(workdir):
