@@ -20,7 +20,7 @@ import time
 import warnings
 from pathlib import Path
 
-from figures import write_figures
+from figures import design_and_refinement_wall_s, phase_walls, write_figures
 
 import yaml
 from calibration_speedup import design_speedup
@@ -59,7 +59,12 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         qc = run_calibration(KNEE, TRIAL, None, out, section)
         figures["calibration_wall_s"] = time.perf_counter() - start
-        figures["calibration_target_wall_s"] = 300.0
+        figures["calibration_target_wall_s"] = 300.0      # issue 5: the 64 + 30 evaluations
+        figures["phases"] = phase_walls(out / "doe.csv")
+        figures["design_and_refinement_wall_s_estimate"] = design_and_refinement_wall_s(figures["phases"])
+        figures["note"] = ("calibration_wall_s: the whole calibration (design, refinement, polish, sensitivity and "
+                           "calibration-space runs); design_and_refinement_wall_s_estimate: the 64 + 30 evaluations' "
+                           "summed wall time over the 2 workers")
         figures["evaluations"] = qc["evaluations"]
         figures["failed"] = qc["failed"]
         figures["initial"] = qc["initial"]

@@ -23,32 +23,19 @@ Usage: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibration_demo_fe.py [-
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
 import warnings
 from pathlib import Path
 
 import yaml
-from figures import write_figures
+from figures import design_and_refinement_wall_s, phase_walls, write_figures
 
 REPO = Path(__file__).resolve().parents[1]
 KNEE = REPO / "results" / "demo" / "knee" / "knee.osim"
 MOTION = REPO / "resources" / "demo" / "trials" / "knee_extension_truth.sto"
 CONTACT = {"knee_contact": "fe", "pf_contact": "ef"}
 EF = {"force_direction": "target"}
-
-
-def _phase_walls(doe_csv: Path) -> dict:
-    """Evaluations and their summed wall time (s) per phase of ``doe.csv``."""
-    phases: dict = {}
-    with open(doe_csv, newline="") as handle:
-        for row in csv.DictReader(handle):
-            entry = phases.setdefault(row["phase"], {"evaluations": 0, "wall_s_sum": 0.0, "failed": 0})
-            entry["evaluations"] += 1
-            entry["wall_s_sum"] += float(row["wall_s"] or 0.0)
-            entry["failed"] += row["status"] != "ok"
-    return phases
 
 
 def main(argv=None) -> int:
@@ -84,14 +71,13 @@ def main(argv=None) -> int:
                               work / "calibration" / "identifiability.csv", work / "truth.json",
                               work / "calibration" / "validation.json",
                               combinations_csv=work / "calibration" / "identifiable_combinations.csv")
-    phases = _phase_walls(work / "calibration" / "doe.csv")
+    phases = phase_walls(work / "calibration" / "doe.csv")
     figures = {
         "truth": {"contact": CONTACT, "ef": EF, "fe": TRUTH_FE, "frames": truth["trial"]["frames"],
                   "flexion_deg": truth["trial"]["flexion_deg"], "wall_s": truth_s},
         "calibration": {"contact": CONTACT, "ef": EF, "fe": section.get("fe") or "FiniteElementContact defaults",
                         "wall_s": wall, "target_design_and_refinement_wall_s": 300.0,
-                        "design_and_refinement_wall_s_estimate": sum(
-                            phases.get(p, {}).get("wall_s_sum", 0.0) for p in ("design", "refinement")) / 2,
+                        "design_and_refinement_wall_s_estimate": design_and_refinement_wall_s(phases),
                         "phases": phases, "evaluations": qc["evaluations"], "failed": qc["failed"],
                         "best_objective": qc["best_objective"], "initial": qc["initial"]},
         "recovery": {k: v for k, v in recovery.items() if k != "provenance"},
