@@ -1,4 +1,7 @@
-"""Shared fixtures: paths of the repository and of the real reference data."""
+"""Shared fixtures: paths of the repository and of the real reference data; the CI-sized
+workflow run and the demo's outputs the stage tests need."""
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -6,6 +9,38 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = (REPO.parent / "shared" / "data").resolve()
 DM = SHARED_DATA / "grand_challenge_DM"
+SNAKEMAKE = Path(sys.executable).parent / "snakemake"
+#: the CI run's config: the default one with a small calibration design and gain tuning
+QUICK_CONFIG = REPO / "tests" / "e2e" / "quick_config.yaml"
+#: what the stage tests of the knee assembly and the demo trial need from a workflow run
+DEMO_KNEE_OUTPUTS = ("results/demo/meshes/femoral_component.stl", "results/demo/segmentation/landmarks.json",
+                     "results/demo/knee/knee.osim", "resources/demo/trials/knee_extension_truth.sto")
+
+
+def run_quick_workflow(workdir: Path, targets=()) -> None:
+    """`snakemake --cores 2` with the CI config in ``workdir`` (all targets, or ``targets``)."""
+    run = subprocess.run([str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--cores", "2",
+                          "--configfile", str(QUICK_CONFIG), *targets], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+
+
+@pytest.fixture(scope="session")
+def quick_workdir(tmp_path_factory) -> Path:
+    """The folder of the CI-sized workflow run, shared by the end-to-end tests (which run all of
+    it) and the stage tests that need the demo's outputs (which run only what they need)."""
+    return tmp_path_factory.mktemp("workflow")
+
+
+@pytest.fixture(scope="session")
+def demo_outputs(quick_workdir) -> Path:
+    """The folder holding :data:`DEMO_KNEE_OUTPUTS`: the repository's own when `make run` made
+    them, else the CI run's, made up to the knee assembly and the demo trials when the end-to-end
+    tests have not already made them (a few minutes)."""
+    if all((REPO / name).is_file() for name in DEMO_KNEE_OUTPUTS):
+        return REPO
+    if not all((quick_workdir / name).is_file() for name in DEMO_KNEE_OUTPUTS):
+        run_quick_workflow(quick_workdir, DEMO_KNEE_OUTPUTS)
+    return quick_workdir
 
 
 @pytest.fixture(scope="session")

@@ -17,17 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SNAKEMAKE = Path(sys.executable).parent / "snakemake"
-QUICK = Path(__file__).with_name("quick_config.yaml")
+from conftest import QUICK_CONFIG as QUICK, SNAKEMAKE, run_quick_workflow
 
 
 @pytest.fixture(scope="module")
-def workdir(repo, tmp_path_factory):
-    work = tmp_path_factory.mktemp("workflow")
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(repo / "Snakefile"), "-d", str(work), "--cores", "2",
-                          "--configfile", str(QUICK)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr[-3000:]
-    return work
+def workdir(quick_workdir):
+    run_quick_workflow(quick_workdir)
+    return quick_workdir
 
 
 def test_outputs_exist(workdir):

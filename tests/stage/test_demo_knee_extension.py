@@ -1,24 +1,23 @@
 """The demo's knee-extension measurement (kneeflow.demo.knee_extension) on the demo's assembled knee."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-KNEE = ROOT / "results" / "demo" / "knee" / "knee.osim"
-MOTION = ROOT / "resources" / "demo" / "trials" / "knee_extension_truth.sto"
 
-pytestmark = pytest.mark.skipif(not KNEE.is_file() or not MOTION.is_file(),
-                                reason="results/demo/knee/knee.osim or the demo trials absent: run `make run` first")
+@pytest.fixture(scope="module")
+def inputs(demo_outputs):
+    """(knee.osim, knee_extension_truth.sto) of the demo (conftest.demo_outputs)."""
+    return (demo_outputs / "results" / "demo" / "knee" / "knee.osim",
+            demo_outputs / "resources" / "demo" / "trials" / "knee_extension_truth.sto")
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
+def generated(tmp_path_factory, inputs):
     from kneeflow.demo.knee_extension import generate_knee_extension
     out = tmp_path_factory.mktemp("knee_extension")
-    summary = generate_knee_extension(KNEE, MOTION, out / "measured.csv", out / "truth.csv", out / "truth.json",
+    summary = generate_knee_extension(*inputs, out / "measured.csv", out / "truth.csv", out / "truth.json",
                                       step_deg=10.0)
     return out, summary
 
@@ -54,11 +53,11 @@ def test_the_measurement_reads_as_a_calibration_trial(generated):
     assert np.all(np.abs(measured.tibiofemoral["anterior_translation_m"]) < 0.05)       # metres, not mm
 
 
-def test_a_shorter_trial_with_conservative_elastic_foundation(tmp_path):
+def test_a_shorter_trial_with_conservative_elastic_foundation(tmp_path, inputs):
     """``max_flexion_deg`` keeps the frames up to it; ``ef_settings`` reach the truth knee (the
     patellofemoral forces along the femoral normal) and are recorded with the truth."""
     from kneeflow.demo.knee_extension import TRUTH_GRID_SPACING_M, generate_knee_extension
-    summary = generate_knee_extension(KNEE, MOTION, tmp_path / "measured.csv", tmp_path / "truth.csv",
+    summary = generate_knee_extension(*inputs, tmp_path / "measured.csv", tmp_path / "truth.csv",
                                       tmp_path / "truth.json", step_deg=10.0, max_flexion_deg=25.0,
                                       ef_settings={"force_direction": "target"})
     measured = pd.read_csv(tmp_path / "measured.csv")

@@ -4,28 +4,24 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from kneeflow.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[2]
-DEMO = ROOT / "results" / "demo"
-MESHES = DEMO / "meshes"
-LANDMARKS = DEMO / "segmentation" / "landmarks.json"
 
-needs_demo = pytest.mark.skipif(not (MESHES / "femoral_component.stl").is_file() or not LANDMARKS.is_file(),
-                                reason="results/demo/meshes and segmentation/landmarks.json absent: run `make run` "
-                                       "(segmentation of the generated demo subject) first")
+@pytest.fixture(scope="module")
+def demo(demo_outputs):
+    """(meshes folder, landmarks.json) of the demo's segmentation (conftest.demo_outputs)."""
+    return demo_outputs / "results" / "demo" / "meshes", demo_outputs / "results" / "demo" / "segmentation" / "landmarks.json"
 
 
 @pytest.fixture(scope="module")
-def assembled(tmp_path_factory):
+def assembled(tmp_path_factory, demo):
     from kneeflow.knee.assemble import run_assemble
     out = tmp_path_factory.mktemp("assemble") / "knee"
-    summary = run_assemble(MESHES, LANDMARKS, out)
+    summary = run_assemble(*demo, out)
     return out, summary
 
 
@@ -35,8 +31,7 @@ def knee(assembled):
     return knee_from_osim(assembled[0] / "knee.osim", contact="ef")
 
 
-@needs_demo
-def test_osim_parses_and_reproduces_ct_pose(assembled):
+def test_osim_parses_and_reproduces_ct_pose(assembled, demo):
     from kneeflow.ms.kinematics import body_transforms
     from kneeflow.ms.osim import parse_osim
     out, summary = assembled
@@ -51,7 +46,7 @@ def test_osim_parses_and_reproduces_ct_pose(assembled):
     assert {"MCLs", "MCLd", "LCL", "PCLal", "PCLpm", "PT", "mPFL", "lPFL"} <= bundles
     assert not bundles & {"ACLam", "ACLpl"}          # TKR: ACL dropped
     # default pose = CT pose: tibia frame in the femur frame as in the landmarks
-    lm = json.loads(LANDMARKS.read_text())
+    lm = json.loads(demo[1].read_text())
     F, T = np.array(lm["femur_frame"]["matrix"]), np.array(lm["tibia_frame"]["matrix"])
     q = np.array([[c.default_value for c in model.coordinates.values()]])
     poses = {b: X[0] for b, X in body_transforms(model, q).items()}
@@ -60,7 +55,6 @@ def test_osim_parses_and_reproduces_ct_pose(assembled):
     assert json.loads((out / "assembly.json").read_text())["provenance"]["inputs"]["landmarks"]["sha256"]
 
 
-@needs_demo
 def test_knee_loads_and_reference_strains(knee):
     assert [c.name for c in knee.contacts] == ["knee_contact", "pf_contact"]
     q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
@@ -78,7 +72,6 @@ def test_knee_loads_and_reference_strains(knee):
         assert gs[col][0] == pytest.approx(knee.osim.coordinates[coord].default_value, abs=1e-9)
 
 
-@needs_demo
 def test_equilibrium_at_ct_pose(knee):
     from kneeflow.knee.equilibrium import EquilibriumSettings, KneeLoads, solve_equilibrium
     loads = KneeLoads(muscle_activation={m: 0.02 for m in knee.muscles})
@@ -87,7 +80,6 @@ def test_equilibrium_at_ct_pose(knee):
     assert np.linalg.norm(state.contacts["knee_contact"].force_n) > 0
 
 
-@needs_demo
 def test_passive_flexion_0_30(knee):
     from kneeflow.knee.equilibrium import EquilibriumSettings
     from kneeflow.knee.simulate import passive_flexion
@@ -96,7 +88,6 @@ def test_passive_flexion_0_30(knee):
     assert all(np.linalg.norm(s.contacts["knee_contact"].force_n) > 0 for s in result.states)
 
 
-@needs_demo
 def test_strands_crossing_the_tibia_wrap_over_a_cylinder(assembled, knee):
     """The superficial MCL's straight path crosses the medial tibial flare: its strands wrap over
     a fitted cylinder on the tibia, are never shorter than straight, and at the CT pose the path
@@ -117,7 +108,6 @@ def test_strands_crossing_the_tibia_wrap_over_a_cylinder(assembled, knee):
     assert len(knee.fast_ligaments.wrap) >= len(mcl)          # the knee model wraps them too
 
 
-@needs_demo
 def test_passive_flexion_to_90_deg(knee):
     from kneeflow.knee.simulate import passive_flexion
     result = passive_flexion(knee, 90.0, step_deg=5.0)           # the workflow rule's setting
@@ -126,9 +116,9 @@ def test_passive_flexion_to_90_deg(knee):
     assert all(50 < f < 2000 for f in forces)                # passive: body weight order or less
 
 
-@needs_demo
-def test_input_errors(tmp_path):
+def test_input_errors(tmp_path, demo):
     from kneeflow.knee.assemble import assemble_knee
+    MESHES, LANDMARKS = demo
     with pytest.raises(InputError, match="landmarks"):
         assemble_knee(MESHES, tmp_path / "none.json", tmp_path / "k.osim")
     bad = tmp_path / "landmarks.json"
@@ -155,7 +145,6 @@ def test_input_errors(tmp_path):
         assemble_knee(meshes, LANDMARKS, tmp_path / "k.osim")
 
 
-@needs_demo
 def test_conservative_knee_is_a_minimisation_with_muscle_potential(assembled):
     """With every contact conservative (elastic foundation along the target's normal), the
     activation-driven muscle tensions follow their lengths in the solve: the residual is the
