@@ -15,12 +15,15 @@ QUICK_CONFIG = REPO / "tests" / "e2e" / "quick_config.yaml"
 #: what the stage tests of the knee assembly and the demo trial need from a workflow run
 DEMO_KNEE_OUTPUTS = ("results/demo/meshes/femoral_component.stl", "results/demo/segmentation/landmarks.json",
                      "results/demo/knee/knee.osim", "resources/demo/trials/knee_extension_truth.sto")
+#: the workflow targets that make them (the implant meshes come with the segmentation)
+DEMO_KNEE_TARGETS = ("results/demo/knee/knee.osim", "resources/demo/trials/knee_extension_truth.sto")
 
 
 def run_quick_workflow(workdir: Path, targets=()) -> None:
     """`snakemake --cores 2` with the CI config in ``workdir`` (all targets, or ``targets``)."""
-    run = subprocess.run([str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--cores", "2",
-                          "--configfile", str(QUICK_CONFIG), *targets], capture_output=True, text=True)
+    # the targets first: --configfile takes every value after it
+    run = subprocess.run([str(SNAKEMAKE), *targets, "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--cores", "2",
+                          "--configfile", str(QUICK_CONFIG)], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-3000:]
 
 
@@ -39,7 +42,7 @@ def demo_outputs(quick_workdir) -> Path:
     if all((REPO / name).is_file() for name in DEMO_KNEE_OUTPUTS):
         return REPO
     if not all((quick_workdir / name).is_file() for name in DEMO_KNEE_OUTPUTS):
-        run_quick_workflow(quick_workdir, DEMO_KNEE_OUTPUTS)
+        run_quick_workflow(quick_workdir, DEMO_KNEE_TARGETS)
     return quick_workdir
 
 
