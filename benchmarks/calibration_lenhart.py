@@ -102,6 +102,9 @@ def main(argv=None) -> int:
         "failed": sum(not e.ok for e in result.evaluations), "calibration_wall_s": wall,
         "trials": report,
         "sensitivity": result.sensitivity.to_dict(orient="records"),
+        # linearised, with the fit's residual noise (no stated noise for these trials)
+        "identifiability": result.identifiability.to_dict(orient="records"),
+        "identifiable_combinations": result.combinations.to_dict(orient="records"),
     }
     write_figures(args.out, figures, echo=False)
     for name, r in report.items():
