@@ -124,7 +124,9 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     parameter -> DOF -> d(model)/d(parameter) (frames,) or None (not estimable: no step moved it,
     or a step failed). Returns one row per parameter: value, prior_sd, standard_error,
     standard_error_alone, half_width_95, strongest_correlation, correlated_with, identifiable
-    (with ``within_sd`` and a note); ``attrs["residual_sd"]``: sigma_d per DOF. ``noise_floor``:
+    (with ``within_sd`` and a note), slope_change, at_bound ("", "lower", "upper");
+    ``attrs["residual_sd"]``: sigma_d per DOF; ``attrs["conditional_on"]``: the inert bounded
+    parameters the others are conditional on. ``noise_floor``:
     DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d. ``at_bound``:
     parameter -> "lower" or "upper" for those the calibration left at a bound (module docstring).
     ``one_sided``: parameter -> DOF -> (J-, J+) (:func:`one_sided_slopes`) where both steps ran;
