@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from kneeflow.calibrate.identifiability import (MAX_SLOPE_CHANGE, Z_95, fisher_information, identifiable_combinations,
+from kneeflow.calibrate.identifiability import (MAX_SLOPE_CHANGE, Z_95, identifiable_combinations,
                                                one_sided_slopes, parameter_identifiability, sensitivity_jacobian,
                                                slope_change)
 
@@ -168,8 +168,7 @@ def test_a_response_that_is_not_linear_over_one_sd_is_not_identifiable():
 def _combinations(names, sd, residuals, jacobians, **kwargs):
     values = {n: 0.0 for n in names}
     table = parameter_identifiability(names, values, sd, residuals, jacobians, **kwargs)
-    usable, fisher, _ = fisher_information(names, residuals, jacobians, kwargs.get("noise_floor"))
-    return table.set_index("parameter"), identifiable_combinations(table, usable, fisher)
+    return table.set_index("parameter"), identifiable_combinations(table)
 
 
 def test_two_parameters_with_one_effect_identify_their_sum_not_each():

@@ -27,8 +27,7 @@ import pandas as pd
 
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
-from .identifiability import (fisher_information, identifiable_combinations, one_sided_slopes, parameter_identifiability,
-                              sensitivity_jacobian)
+from .identifiability import identifiable_combinations, one_sided_slopes, parameter_identifiability, sensitivity_jacobian
 from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube,
                      polish, refine, timed_call)
 from .measured import MeasuredKinematics
@@ -254,5 +253,4 @@ def _identifiability(parameters, found: Evaluation, calibrated: dict, ran: dict,
                                       residuals, jacobians, settings.identifiable_within_sd,
                                       noise_floor=settings.measurement_noise, at_bound=at_bound,
                                       one_sided=one_sided)
-    usable, fisher, _ = fisher_information(names, residuals, jacobians, settings.measurement_noise)
-    return table, identifiable_combinations(table, usable, fisher)
+    return table, identifiable_combinations(table)

@@ -56,6 +56,8 @@ Z_95 = 1.959963984540054     # two-sided 95 % normal quantile
 MAX_SLOPE_CHANGE = 0.5
 #: a combination "weighs" a parameter whose coefficient is at least this (unit-norm combinations)
 COMBINATION_WEIGHT = 0.1
+#: the columns of :func:`identifiable_combinations` before the per-parameter coefficients
+COMBINATION_META_COLUMNS = ("combination", "half_width_95_sd", "identifiable", "note")
 
 
 def sensitivity_jacobian(calibrated_value: float, calibrated: np.ndarray,
@@ -126,7 +128,8 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     standard_error_alone, half_width_95, strongest_correlation, correlated_with, identifiable
     (with ``within_sd`` and a note), slope_change, at_bound ("", "lower", "upper");
     ``attrs["residual_sd"]``: sigma_d per DOF; ``attrs["conditional_on"]``: the inert bounded
-    parameters the others are conditional on. ``noise_floor``:
+    parameters the others are conditional on; ``attrs["fisher"]``: (usable parameters, F) of
+    :func:`fisher_information`, for :func:`identifiable_combinations`. ``noise_floor``:
     DOF -> the measurement's noise sd (mm, deg), a lower bound of sigma_d. ``at_bound``:
     parameter -> "lower" or "upper" for those the calibration left at a bound (module docstring).
     ``one_sided``: parameter -> DOF -> (J-, J+) (:func:`one_sided_slopes`) where both steps ran;
@@ -207,19 +210,20 @@ def parameter_identifiability(names: list[str], values: dict, prior_sd: dict, re
     table = pd.DataFrame(rows)
     table.attrs["residual_sd"] = sigma
     table.attrs["conditional_on"] = inert
+    table.attrs["fisher"] = (usable, F)
     return table
 
 
-def identifiable_combinations(table: pd.DataFrame, usable: list[str], fisher: np.ndarray,
-                              max_slope_change: float = MAX_SLOPE_CHANGE) -> pd.DataFrame:
-    """The parameter combinations the data identify (module docstring), from the
-    :func:`parameter_identifiability` ``table`` and the :func:`fisher_information` (``usable``,
-    ``fisher``) it was computed from. One row per eigen-direction, best determined first:
+def identifiable_combinations(table: pd.DataFrame, max_slope_change: float = MAX_SLOPE_CHANGE) -> pd.DataFrame:
+    """The parameter combinations the data identify (module docstring), from a
+    :func:`parameter_identifiability` ``table`` and the Fisher information it was computed from
+    (its ``attrs["fisher"]``). One row per eigen-direction, best determined first:
     ``combination`` (1, 2, ...), ``half_width_95_sd`` (in units of the parameters' sd),
     ``identifiable``, ``note``, and one column per usable parameter with its coefficient on
     theta_j / sd_j (unit norm; the largest coefficient positive)."""
+    usable, fisher = table.attrs["fisher"]
     rows = table.set_index("parameter")
-    columns = ["combination", "half_width_95_sd", "identifiable", "note", *usable]
+    columns = [*COMBINATION_META_COLUMNS, *usable]
     if not usable:
         return pd.DataFrame(columns=columns)
     within = float(rows["within_sd"].iloc[0])

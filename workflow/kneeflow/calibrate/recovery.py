@@ -31,7 +31,7 @@ import yaml
 
 from ..errors import InputError
 from ..provenance import provenance, write_json
-from .identifiability import COMBINATION_WEIGHT
+from .identifiability import COMBINATION_META_COLUMNS, COMBINATION_WEIGHT
 from .trial import DOFS
 
 
@@ -61,10 +61,9 @@ def combination_recovery(calibrated: dict, combinations: pd.DataFrame, truth: di
     """Per row of ``identifiable_combinations.csv``: its coefficients, half-width, whether it is
     identifiable, and its error against the truth (module docstring; None where a parameter it
     involves has no known true value)."""
-    meta = {"combination", "half_width_95_sd", "identifiable", "note"}
     out = []
     for _, row in combinations.iterrows():
-        coefficients = {name: float(row[name]) for name in combinations.columns if name not in meta}
+        coefficients = {name: float(row[name]) for name in combinations.columns if name not in COMBINATION_META_COLUMNS}
         unknown = [name for name in coefficients if name not in calibrated["parameters"]]
         if unknown:
             raise InputError(None, f"identifiable_combinations.csv: {unknown[0]}", "a calibrated parameter", "unknown")
@@ -168,7 +167,7 @@ def write_recovery(calibrated_yaml, sensitivity_csv, identifiability_csv, truth_
     combinations = None
     if combinations_csv is not None:
         combinations = _read(combinations_csv, "identifiable combinations table")
-        for column in ("combination", "half_width_95_sd", "identifiable"):
+        for column in COMBINATION_META_COLUMNS[:3]:           # the note may be empty
             if column not in combinations.columns:
                 raise InputError(combinations_csv, column, "the calibration's identifiable_combinations.csv column",
                                  "missing")
