@@ -10,7 +10,9 @@ demo:                           # the generated demo subject (resources/demo/)
   spacing_mm: 0.5               # CT voxel size
   noise_hu: 20.0                # Gaussian image noise (SD)
   psf_sigma_mm: 0.4             # Gaussian point-spread (SD)
-  knee_extension_step_deg: 5.0  # one frame of the measured knee extension per this much flexion (0-90 deg: 19)
+  knee_extension_step_deg: 5.0  # one frame of the measured knee extension per this much flexion (0-75 deg: 16)
+  knee_extension_max_flexion_deg: 75.0   # the knee extension's last flexion (the truth knee has no
+                                # equilibrium past ~79.5 deg with FE contact; config/README.md)
 
 segment:
   image_units: mm               # spatial units the NIfTI header must declare (mm or m)
@@ -55,7 +57,8 @@ calibration:                    # knee-extension calibration (subjects with a ca
   weights: {ap: 1.0, ie: 1.0}
   measurement_noise: {ap: 0.3, ie: 0.3}   # the trial's stated noise sd (mm, deg): floor of the identifiability's
                                 # residual noise (the demo trial's, kneeflow.demo.knee_extension)
-  contact: ef                   # ef | fe | per pair, e.g. {knee_contact: fe, pf_contact: ef}
+  contact: {tibiofemoral: fe, patellofemoral: ef}   # ef | fe | per pair role or pair name; with an FE
+                                # pair, elastic foundation pushes along the femoral normal (conservative)
   activation: 0.10              # knee muscles without a tension in the loads (the demo trial's co-activation)
   gravity: true
   parameters:                   # the demo's cruciate-retaining TKR: PCL, MCL and LCL reference strains,
@@ -77,5 +80,5 @@ prediction:                     # load-controlled prediction (subjects with a pr
   target_lowpass_hz: 6          # the measured targets are low-passed (zero phase) before use
   feed_forward: true            # computed-torque feed-forward of the quadriceps from the last step
   max_tracking_error_deg: 20    # a flexion further than this from its target stops the run (diverged)
-  contact: ef
+  contact: {tibiofemoral: fe, patellofemoral: ef}   # the calibration's: the model it calibrated
 

@@ -40,7 +40,7 @@ def package_files(*relative):
 
 #: the demo settings only the knee-extension trial reads (editing them reruns it and what follows,
 #: not the demo's CT or motion trials)
-DEMO_KNEE_EXTENSION_KEYS = ("knee_extension_step_deg",)
+DEMO_KNEE_EXTENSION_KEYS = ("knee_extension_step_deg", "knee_extension_max_flexion_deg")
 
 
 def demo_settings(knee_extension=False):

@@ -23,6 +23,7 @@ properties:
       noise_hu: {type: number, minimum: 0, maximum: 500, default: 20.0}
       psf_sigma_mm: {type: number, minimum: 0, maximum: 5, default: 0.4}
       knee_extension_step_deg: {type: number, minimum: 0.5, maximum: 15, default: 5.0}
+      knee_extension_max_flexion_deg: {type: number, minimum: 30, maximum: 90, default: 75.0, description: "the demo knee extension's last flexion (deg); it must cover the demo lunge's"}
   segment:
     type: object
     additionalProperties: false
@@ -112,11 +113,11 @@ properties:
         propertyNames: {enum: [ap, ml, si, ie, vv]}
         additionalProperties: {type: number, minimum: 0, maximum: 100}
       contact:
-        description: "ef or fe for every contact pair, or per pair ({knee_contact: fe, pf_contact: ef})"
+        description: "ef or fe for every contact pair, or per pair role or name ({tibiofemoral: fe, patellofemoral: ef}, {knee_contact: fe, pf_contact: ef})"
         oneOf:
           - {enum: [ef, fe]}
           - {type: object, additionalProperties: {enum: [ef, fe, none]}}
-        default: ef
+        default: {tibiofemoral: fe, patellofemoral: ef}
       fe:
         type: object
         description: finite-element contact settings (mesh_size_m, contact_mesh_size_m, order)
@@ -167,9 +168,11 @@ properties:
       damping_nm_s: {type: number, minimum: 0}
       inertia_kgm2: {type: number, exclusiveMinimum: 0}
       contact:
+        description: "as calibration.contact"
         oneOf:
           - {enum: [ef, fe]}
           - {type: object, additionalProperties: {enum: [ef, fe, none]}}
+        default: {tibiofemoral: fe, patellofemoral: ef}
       fe: {type: object}
       ef:
         type: object

@@ -35,12 +35,12 @@ def test_truth_differs_from_the_defaults_and_stays_hidden_in_its_own_file(genera
 def test_measurement_is_the_truth_plus_the_stated_noise(generated):
     out, summary = generated
     measured, truth = pd.read_csv(out / "measured.csv"), pd.read_csv(out / "truth.csv")
-    np.testing.assert_allclose(measured["tf_flexion_deg"], np.arange(0, 91, 10), atol=1e-6)
+    np.testing.assert_allclose(measured["tf_flexion_deg"], np.arange(0, 71, 10), atol=1e-6)   # to 75 deg
     np.testing.assert_allclose(measured["tf_flexion_deg"], truth["tf_flexion_deg"])
     noise = np.concatenate([(measured[c] - truth[c]).to_numpy() for c in measured.columns
                             if c.endswith(("_mm", "_deg")) and c != "tf_flexion_deg"])
-    assert len(noise) == 50
-    assert 0.2 < noise.std() < 0.4 and abs(noise.mean()) < 0.12            # 0.3 mm / 0.3 deg, 50 samples
+    assert len(noise) == 40
+    assert 0.2 < noise.std() < 0.4 and abs(noise.mean()) < 0.13            # 0.3 mm / 0.3 deg, 40 samples
     assert summary["trial"]["noise"] == {"translation_mm": 0.3, "rotation_deg": 0.3, "seed": 0,
                                          "distribution": "independent Gaussian per frame and coordinate"}
 
@@ -49,8 +49,33 @@ def test_the_measurement_reads_as_a_calibration_trial(generated):
     from kneeflow.calibrate.measured import read_measured_kinematics
     out, _ = generated
     measured = read_measured_kinematics(out / "measured.csv")
-    assert measured.n_frames == 10 and "anterior_translation_m" in measured.tibiofemoral
+    assert measured.n_frames == 8 and "anterior_translation_m" in measured.tibiofemoral
     assert np.all(np.abs(measured.tibiofemoral["anterior_translation_m"]) < 0.05)       # metres, not mm
+
+
+def test_the_truth_contact_is_finite_element_on_a_finer_mesh_than_the_calibration(generated):
+    """Issue 5: the truth is simulated with finite-element contact on a finer mesh than the
+    calibration's (its defaults), the patellofemoral elastic foundation on a finer grid, its
+    force along the femoral normal (conservative beside the FE insert)."""
+    from kneeflow.knee.contact_fe import FiniteElementContact
+    from kneeflow.knee.spec import DEFAULT_CONTACT
+    import inspect
+    _, summary = generated
+    trial = summary["trial"]
+    assert trial["contact"] == DEFAULT_CONTACT == {"tibiofemoral": "fe", "patellofemoral": "ef"}
+    defaults = {k: v.default for k, v in inspect.signature(FiniteElementContact).parameters.items()}
+    assert trial["fe"]["mesh_size_m"] < defaults["mesh_size_m"]
+    assert trial["fe"]["contact_mesh_size_m"] < 0.5 * defaults["mesh_size_m"]     # the default contact size
+    assert trial["grid_spacing_m"] < 0.5e-3 and trial["flexion_deg"] == pytest.approx([0.0, 70.0])
+
+
+def test_the_truth_knee_has_conservative_contact(inputs):
+    from kneeflow.demo.knee_extension import truth_knee
+    knee, truth = truth_knee(inputs[0])
+    models = {p.name: p.model for p in knee.contacts}
+    assert type(models["knee_contact"]).__name__ == "FiniteElementContact"
+    assert models["pf_contact"].force_direction == "target"
+    assert set(truth) == {"PCLal", "PCLpm", "MCLs", "MCLd", "LCL"}
 
 
 def test_a_shorter_trial_with_conservative_elastic_foundation(tmp_path, inputs):

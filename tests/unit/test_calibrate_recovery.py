@@ -85,6 +85,17 @@ def test_contact_models_per_pair():
         contact_models("abaqus", pairs)
 
 
+def test_contact_models_by_role_any_pair_names():
+    """The default {tibiofemoral: fe, patellofemoral: ef} applies to DM's knee_contact and to
+    Lenhart's tf_contact alike; a pair's own entry wins over its role's, the role's over default."""
+    roles = {"tf_contact": "tibiofemoral", "pf_contact": "patellofemoral"}
+    by_role = {"tibiofemoral": "fe", "patellofemoral": "ef"}
+    assert contact_models(by_role, ["tf_contact", "pf_contact"], roles=roles) == {"tf_contact": "fe", "pf_contact": "ef"}
+    assert contact_models({**by_role, "tf_contact": "none"}, ["tf_contact", "pf_contact"], roles=roles)["tf_contact"] == "none"
+    assert contact_models({"tibiofemoral": "fe", "default": "none"}, ["tf_contact", "other"],
+                          roles={"tf_contact": "tibiofemoral"}) == {"tf_contact": "fe", "other": "none"}
+
+
 def test_identifiable_combinations_are_recovered_against_the_truth_in_sd():
     """Combination 1 = 0.6 PCLal/sd + 0.8 LCL/sd: errors +0.005 and -0.005 give -0.05 sd, i.e.
     -0.001 in reference strain (x the largest sd it weighs, 0.02): recovered. Combination 2 is not

@@ -1,6 +1,6 @@
 """Rule demo_knee_extension: the demo's measured knee-extension kinematics (thin wrapper of
 kneeflow.demo.knee_extension.generate_knee_extension)."""
-from kneeflow.demo.knee_extension import generate_knee_extension
+from kneeflow.demo.knee_extension import MAX_FLEXION_DEG, generate_knee_extension
 from kneeflow.snakemake_support import run_rule
 
 
@@ -9,7 +9,8 @@ def main():
     out = snakemake.output
     generate_knee_extension(snakemake.input.knee, snakemake.input.truth_motion, out.measured, out.truth,
                             out.properties, seed=int(demo.get("seed", 0)),
-                            step_deg=float(demo.get("knee_extension_step_deg", 5.0)))
+                            step_deg=float(demo.get("knee_extension_step_deg", 5.0)),
+                            max_flexion_deg=float(demo.get("knee_extension_max_flexion_deg", MAX_FLEXION_DEG)))
 
 
 run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)

@@ -14,12 +14,12 @@ the model fitting itself):
    ``truth/ligament_properties.json``, which only the validation rule reads;
 3. a slow knee extension through the trial's knee flexion under uniform low co-activation of
    the knee's muscles (:data:`TRIAL_ACTIVATION`), gravity on the shank along the femoral long
-   axis (the knee model has no hip);
-   the flexion of the demo's knee-extension motion (``knee_extension_truth.sto``, the
-   from full extension to peak flexion, one frame per ``step_deg``), secondary coordinates by equilibrium
-   with contact finer than the calibration's (:data:`TRUTH_CONTACT`: elastic foundation on a
-   0.25 mm distance grid; finite-element insert contact selectable but not yet robust on the demo
-   knee: the issue asks for it, see the note there);
+   axis (the knee model has no hip): the flexion of the demo's knee-extension motion
+   (``knee_extension_truth.sto``) from full extension to :data:`MAX_FLEXION_DEG`, one frame per
+   ``step_deg``, secondary coordinates by equilibrium with contact finer than the calibration's
+   (:data:`TRUTH_CONTACT`: the insert by finite elements on a 2 mm / 1 mm mesh, the calibration's
+   default 3 mm / 1.5 mm; the patellofemoral pair by elastic foundation on a 0.25 mm grid, the
+   calibration's 0.5 mm);
 4. measurement noise: Gaussian, ``noise_mm`` on translations and ``noise_deg`` on rotations
    (default 0.3 mm / 0.3 deg, the order of biplane fluoroscopy / dynamic MRI errors).
 
@@ -44,13 +44,20 @@ log = logging.getLogger("kneeflow.demo")
 #: inside the demo calibration's bounds (+-0.06 about the atlas) and away from zero, so that a
 #: calibration that returns the defaults fails the recovery check.
 TRUE_REFERENCE_STRAIN_SHIFT = {"PCLal": 0.03, "PCLpm": -0.025, "MCLs": -0.02, "MCLd": 0.025, "LCL": 0.035}
-#: the truth's contact: elastic foundation on signed-distance grids of 0.25 mm (the calibration's:
-#: 0.5 mm). Finite-element insert contact (P1, 2 mm bulk / 1 mm contact mesh) is selectable
-#: (``contact={"knee_contact": "fe", "pf_contact": "ef"}``) but its passive flexion on the demo
-#: knee does not converge at every frame between 45 and 65 deg (open, knee-model issue).
-TRUTH_CONTACT = {"default": "ef"}
+#: the truth's contact: finite-element insert (P1, :data:`TRUTH_FE`: 2 mm bulk / 1 mm contact mesh,
+#: the calibration's FE defaults 3 / 1.5 mm) and patellofemoral elastic foundation on 0.25 mm
+#: signed-distance grids (the calibration's: 0.5 mm), its force along the femoral component's
+#: normal (conservative beside the FE pair, :func:`kneeflow.knee.model.knee_from_osim`)
+TRUTH_CONTACT = {"tibiofemoral": "fe", "patellofemoral": "ef"}
 TRUTH_GRID_SPACING_M = 0.25e-3
 TRUTH_FE = {"mesh_size_m": 2.0e-3, "contact_mesh_size_m": 1.0e-3}
+#: the trial's last flexion (deg; config ``demo.knee_extension_max_flexion_deg``). Past about
+#: 79.5 deg the truth knee with conservative (finite-element) contact has no equilibrium next to
+#: the previous frame's: its collaterals are slack, internal rotation is held by the insert's
+#: conformity alone, the tangent's lowest eigenvalue (96 % internal rotation) falls to ~10 N m/rad
+#: and the solution jumps to varus 12 deg (measured, stop-16 session). A seated knee extension
+#: from 75 deg covers the demo lunge (20-61 deg), whose rotation coupling is read from it.
+MAX_FLEXION_DEG = 75.0
 #: uniform activation of every knee muscle in the trial (low co-activation of a slow seated
 #: extension). At 2 % (a passive limb) the demo knee's patella is so lightly held that Newton
 #: stalls at the 0.1 N level in a third of the design's corners; at 10 % every corner converges.
@@ -90,18 +97,29 @@ def true_properties(knee) -> dict:
     return {b: nominal[b]["reference_strain"] + s for b, s in TRUE_REFERENCE_STRAIN_SHIFT.items()}
 
 
+def truth_knee(knee_osim, contact=None, fe_settings: dict | None = None, ef_settings: dict | None = None):
+    """The truth knee (module docstring, 1-2): the assembled knee with :data:`TRUTH_CONTACT`
+    (or ``contact``) and the hidden true reference strains; returns (knee, {bundle: strain})."""
+    from ..calibrate.parameters import apply_parameters
+    from ..knee.model import knee_from_osim
+
+    ef_settings = {"grid_spacing_m": TRUTH_GRID_SPACING_M, **(ef_settings or {})}
+    knee = knee_from_osim(knee_osim, contact=dict(contact or TRUTH_CONTACT), fe_settings=dict(fe_settings or TRUTH_FE),
+                          contact_settings=ef_settings)
+    truth = true_properties(knee)
+    return apply_parameters(knee, {f"{b}.reference_strain": v for b, v in truth.items()}), truth
+
+
 def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, properties_json, seed: int = 0,
                             step_deg: float = 5.0, noise_mm: float = 0.3, noise_deg: float = 0.3,
                             contact=None, fe_settings: dict | None = None, activation: float = TRIAL_ACTIVATION,
-                            ef_settings: dict | None = None, max_flexion_deg: float | None = None) -> dict:
+                            ef_settings: dict | None = None, max_flexion_deg: float | None = MAX_FLEXION_DEG) -> dict:
     """Simulate the truth knee's passive extension and write the measured (noisy) and true
     kinematics and the true properties; return a summary. ``ef_settings``: elastic-foundation
-    settings over the truth's grid spacing (e.g. ``{"force_direction": "target"}``);
-    ``max_flexion_deg``: the trial's frames up to this flexion only."""
+    settings over the truth's grid spacing (e.g. ``{"force_direction": "casting"}``);
+    ``max_flexion_deg``: the trial's frames up to this flexion only (None: the whole motion)."""
     from ..calibrate.measured import MeasuredKinematics
-    from ..calibrate.parameters import apply_parameters
     from ..calibrate.trial import TrialLoads, model_kinematics, simulate_trial
-    from ..knee.model import knee_from_osim
 
     t0 = time.perf_counter()
     contact = dict(contact or TRUTH_CONTACT)
@@ -111,9 +129,7 @@ def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, prope
         keep = flexion <= np.deg2rad(max_flexion_deg) + 1e-12
         times, flexion = times[keep], flexion[keep]
     ef_settings = {"grid_spacing_m": TRUTH_GRID_SPACING_M, **(ef_settings or {})}
-    knee = knee_from_osim(knee_osim, contact=contact, fe_settings=fe_settings, contact_settings=ef_settings)
-    truth = true_properties(knee)
-    knee = apply_parameters(knee, {f"{b}.reference_strain": v for b, v in truth.items()})
+    knee, truth = truth_knee(knee_osim, contact, fe_settings, ef_settings)
     log.info("truth knee: passive extension %.0f -> %.0f deg, %d frames, contact %s",
              np.rad2deg(flexion[0]), np.rad2deg(flexion[-1]), len(flexion), contact)
     trial = MeasuredKinematics(times, {"flexion_rad": flexion, "anterior_translation_m": np.zeros_like(flexion)},
@@ -141,7 +157,7 @@ def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, prope
                           "the femoral long axis", "activation": activation,
                   "frames": len(times), "flexion_deg": [float(np.rad2deg(flexion[0])), float(np.rad2deg(flexion[-1]))],
                   "contact": contact, "grid_spacing_m": TRUTH_GRID_SPACING_M, "ef": ef_settings,
-                  "fe": fe_settings if "fe" in contact.values() else None,
+                  "fe": fe_settings if "fe" in contact.values() else None, "max_flexion_deg": max_flexion_deg,
                   "noise": {"translation_mm": noise_mm, "rotation_deg": noise_deg, "seed": seed,
                             "distribution": "independent Gaussian per frame and coordinate"}},
         "seconds": time.perf_counter() - t0,

@@ -4,7 +4,7 @@ What the prediction stage is validated against (issue: "its lunge trial comes fr
 generator's knee with the hidden true properties"):
 
 1. the truth knee of :mod:`.knee_extension` (the demo's assembled knee, the hidden true reference
-   strains, elastic-foundation contact on a 0.25 mm grid);
+   strains, its finer finite-element insert and elastic-foundation patellofemoral contact);
 2. the lunge's weight-bearing part (flexion >= ``min_flexion_deg``: the prediction's window) at
    ``time_step_s``, under the prediction's loads (:func:`kneeflow.predict.trial.read_trial_loads`:
    -tau of the musculoskeletal stage's inverse dynamics on the knee coordinates, its hamstring and
@@ -35,8 +35,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import InputError
 from ..provenance import provenance, write_json
-from .knee_extension import GS_OUTPUT, TRUTH_CONTACT, TRUTH_GRID_SPACING_M, true_properties
+from .knee_extension import GS_OUTPUT, TRUTH_CONTACT, TRUTH_FE, TRUTH_GRID_SPACING_M, truth_knee
 
 log = logging.getLogger("kneeflow.demo")
 
@@ -102,9 +103,7 @@ def generate_lunge(knee_osim, ms_trial_dir, knee_extension_truth_csv, measured_c
                    summary_json, seed: int = 0, time_step_s: float = 0.01, min_flexion_deg: float = 20.0,
                    noise_mm: float = 0.3, noise_deg: float = 0.3) -> dict:
     """Simulate the truth knee through the lunge (module docstring); write the files."""
-    from ..calibrate.parameters import apply_parameters
     from ..knee.equilibrium import EquilibriumSettings, GSLoad
-    from ..knee.model import knee_from_osim
     from ..knee.simulate import SimulationResult
     from ..knee.stage import forces_table
     from ..predict.load_controlled import (IE_COORDINATE, QUADRICEPS_FLOOR_N, internal_rotation, loaded_start,
@@ -114,10 +113,7 @@ def generate_lunge(knee_osim, ms_trial_dir, knee_extension_truth_csv, measured_c
 
     t0 = time.perf_counter()
     ms_trial_dir = Path(ms_trial_dir)
-    knee = knee_from_osim(knee_osim, contact=dict(TRUTH_CONTACT),
-                          contact_settings={"grid_spacing_m": TRUTH_GRID_SPACING_M})
-    truth = true_properties(knee)
-    knee = apply_parameters(knee, {f"{b}.reference_strain": v for b, v in truth.items()})
+    knee, truth = truth_knee(knee_osim)
     targets = read_targets(ms_trial_dir)
     loads = read_trial_loads(ms_trial_dir, 0.02)
     inertia = distal_inertia_from_model(ms_trial_dir / "scaled_model.json")
@@ -127,6 +123,13 @@ def generate_lunge(knee_osim, ms_trial_dir, knee_extension_truth_csv, measured_c
     acceleration = np.interp(times, targets.time_s,
                              np.gradient(np.gradient(targets.flexion_rad, targets.time_s), targets.time_s))
     coupling = rotation_coupling(knee_extension_truth_csv)
+    beyond = (flexion < coupling[0][0] - 1e-9) | (flexion > coupling[0][-1] + 1e-9)
+    if beyond.any():
+        raise InputError(knee_extension_truth_csv, "tf_flexion_deg",
+                         f"the truth knee extension over the lunge's flexion, "
+                         f"{np.rad2deg(flexion.min()):.1f}-{np.rad2deg(flexion.max()):.1f} deg (its rotation coupling; "
+                         "raise demo.knee_extension_max_flexion_deg)",
+                         f"{np.rad2deg(coupling[0][0]):.1f}-{np.rad2deg(coupling[0][-1]):.1f} deg")
     rotation = np.interp(flexion, *coupling)
     loads_at = loads_with_inertia(knee, loads, targets, inertia)
     equilibrium = EquilibriumSettings(**EQUILIBRIUM_OPTIONS)
@@ -176,7 +179,7 @@ def generate_lunge(knee_osim, ms_trial_dir, knee_extension_truth_csv, measured_c
         "rotation": "held on the truth knee's passive rotation-flexion coupling by a "
                     f"{ROTATION_STIFFNESS_NM_RAD:g} N m/rad spring (its reaction: rotation_torque_Nm)",
         "quadriceps": "the tension whose flexion moment gives the measured flexion acceleration",
-        "contact": TRUTH_CONTACT, "grid_spacing_m": TRUTH_GRID_SPACING_M, "reference_strain": truth,
+        "contact": TRUTH_CONTACT, "fe": TRUTH_FE, "grid_spacing_m": TRUTH_GRID_SPACING_M, "reference_strain": truth,
         "peak_tf_contact_N": float(forces["knee_contact_total_N"].max()),
         "peak_quadriceps_N": float(np.max(tensions)),
         "noise": {"translation_mm": noise_mm, "rotation_deg": noise_deg, "seed": seed,

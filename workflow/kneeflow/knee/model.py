@@ -240,22 +240,44 @@ def layer_thickness(meta, mesh: trimesh.Trimesh, folders: list[Path], assumption
 CONTACT_MODELS = ("ef", "fe", "none")
 
 
-def contact_models(contact, pairs: list[str], source=None) -> dict[str, str]:
+#: pair roles a ``contact`` mapping may name instead of a pair (any OpenSim-JAM knee: the pair
+#: cast on the tibia, the insert or tibial cartilage, and the pair cast on the patella)
+CONTACT_ROLES = ("tibiofemoral", "patellofemoral")
+
+
+def contact_models(contact, pairs: list[str], source=None, roles: dict[str, str] | None = None) -> dict[str, str]:
     """The contact model of each pair: ``contact`` is one of :data:`CONTACT_MODELS` for all, or a
-    mapping {pair name: model} with an optional ``default`` entry (e.g. ``{knee_contact: fe,
-    pf_contact: ef}`` where only the tibial insert is a closed solid)."""
+    mapping {pair name or role: model} with an optional ``default`` entry (e.g. ``{knee_contact: fe,
+    pf_contact: ef}``, or by role ``{tibiofemoral: fe, patellofemoral: ef}``, where only the tibial
+    insert is a closed solid). ``roles``: pair name -> one of :data:`CONTACT_ROLES`; a pair's own
+    entry wins over its role's, its role's over ``default``."""
     if isinstance(contact, str):
         contact = {"default": contact}
     contact = dict(contact)
-    unknown = sorted(set(contact) - set(pairs) - {"default"})
+    roles = dict(roles or {})
+    unknown = sorted(set(contact) - set(pairs) - {"default"} - set(CONTACT_ROLES))
     if unknown:
-        raise InputError(source, f"contact: {', '.join(unknown)}", f"contact pairs of the model ({', '.join(pairs)}) "
-                         "or default", "unknown pair")
-    out = {p: str(contact.get(p, contact.get("default", "ef"))) for p in pairs}
+        raise InputError(source, f"contact: {', '.join(unknown)}", f"contact pairs of the model ({', '.join(pairs)}), "
+                         f"{', '.join(CONTACT_ROLES)} or default", "unknown pair")
+    fallback = contact.get("default", "ef")
+    out = {p: str(contact.get(p, contact.get(roles.get(p), fallback))) for p in pairs}
     bad = {p: m for p, m in out.items() if m not in CONTACT_MODELS}
     if bad:
         raise InputError(source, "contact", "'ef', 'fe' or 'none' (for all pairs or per pair)", repr(bad))
     return out
+
+
+def _contact_roles(osim, pairs: list[str], tibia: str, patella: str) -> dict[str, str]:
+    """Each pair's role (:data:`CONTACT_ROLES`) by the bodies of its two meshes."""
+    roles = {}
+    for name in pairs:
+        force = osim.contact_forces[name]
+        bodies = {osim.contact_meshes[force.casting_mesh].body, osim.contact_meshes[force.target_mesh].body}
+        if patella in bodies:
+            roles[name] = "patellofemoral"
+        elif tibia in bodies:
+            roles[name] = "tibiofemoral"
+    return roles
 
 
 def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | dict = "ef",
@@ -269,7 +291,9 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
     ``Smith2018ArticularContactForce`` pairs of ``Smith2018ContactMesh`` meshes (material and
     thickness from the file). ``contact``: ``"ef"`` (elastic foundation, the file's formulation)
     or ``"fe"`` (finite element of the casting body, :mod:`kneeflow.knee.contact_fe`), or ``"none"``,
-    for every pair or per pair (:func:`contact_models`).
+    for every pair or per pair (:func:`contact_models`). Elastic-foundation forces act along the
+    casting mesh's normals (OpenSim-JAM) unless ``contact_settings`` say ``force_direction``, or a
+    pair is finite element: then along the target's normals, conservative like the FE pair.
     ``muscles``: the muscles acting on the knee (default: every muscle with a path point on the
     tibia or patella or a body distal to them). ``derived_meshes``: contact mesh file -> {"offset_of":
     surface file, "offset_m": thickness} for a mesh the model names but the data lack (Lenhart's
@@ -312,7 +336,12 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
     settings = dict(contact_settings or {})
     derived = dict(derived_meshes or {})
     assumptions: list[str] = []
-    pair_models = contact_models(contact, [n for n, f in osim.contact_forces.items() if f.applies_force], path)
+    active = [n for n, f in osim.contact_forces.items() if f.applies_force]
+    pair_models = contact_models(contact, active, path, roles=_contact_roles(osim, active, tibia, patella))
+    # beside a finite-element pair, elastic-foundation forces along the target's normal: every
+    # contact force is then a potential's gradient and each equilibrium that potential's minimum
+    # (with OpenSim-JAM's casting normal beside an FE insert the demo's Newton solve stalls)
+    ef_direction = "target" if "fe" in pair_models.values() else "casting"
     for name, force in osim.contact_forces.items():
         if not force.applies_force or pair_models[name] == "none":
             continue
@@ -343,7 +372,7 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
             law = "nonlinear" if (force.elastic_foundation_formulation or "linear") == "nonlinear" else "linear"
             pair_model = ElasticFoundationContact(cast_mesh, target_mesh, layer, other, law=law,
                                                   grid_spacing_m=settings.get("grid_spacing_m", 0.5e-3),
-                                                  force_direction=settings.get("force_direction", "casting"))
+                                                  force_direction=settings.get("force_direction", ef_direction))
         elif contact == "fe":
             from .contact_fe import FiniteElementContact  # noqa: PLC0415 (optional, heavier)
             solid = _casting_solid(osim, cast, cast_mesh, folders)

@@ -43,11 +43,20 @@ def clear_knee_cache() -> None:
     _KNEES.clear()
 
 
+#: the calibration's and the prediction's contact unless their config section names one (issue 5:
+#: finite-element contact by default): the tibiofemoral pair by finite elements of its casting
+#: solid (the insert), the patellofemoral pair by elastic foundation (the assembled knee's
+#: patellar button is a surface, not a solid), its force then along the femoral component's
+#: normal (:func:`kneeflow.knee.model.knee_from_osim`)
+DEFAULT_CONTACT = {"tibiofemoral": "fe", "patellofemoral": "ef"}
+
+
 def knee_spec_from_config(knee_path, section: dict, geometry_dir=None) -> KneeSpec:
-    """A spec from a config section: ``contact`` (one model or per pair), ``fe`` and ``ef``
-    settings, ``derived_meshes`` ({mesh file: {offset_of, offset_m}})."""
+    """A spec from a config section: ``contact`` (one model, per pair or per role; default
+    :data:`DEFAULT_CONTACT`), ``fe`` and ``ef`` settings, ``derived_meshes`` ({mesh file:
+    {offset_of, offset_m}})."""
     derived = tuple((m, d["offset_of"], float(d["offset_m"])) for m, d in (section.get("derived_meshes") or {}).items())
-    contact = section.get("contact", "ef")
+    contact = section.get("contact", DEFAULT_CONTACT)
     contact = tuple(sorted(contact.items())) if isinstance(contact, dict) else contact
     fe = tuple(sorted((section.get("fe") or {}).items()))
     ef = tuple(sorted((section.get("ef") or {}).items()))
