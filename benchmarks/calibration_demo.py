@@ -5,11 +5,16 @@
 Targets (issue 5): 64 + 30 evaluations in <= 5 min wall on 2 cores; speed-up >= 1.7; calibrated
 RMS <= 1.2 x the noise for AP and IE; identifiable reference strains within 0.02 of the truth.
 
+The config's contact is the default: the finite-element insert (the truth's knee extension is
+simulated on a finer FE mesh, ``kneeflow.demo.knee_extension``). ``--contact ef`` measures the
+elastic-foundation alternative on the same trial (written to ``calibration_demo_ef.json``).
+
 Needs the demo's assembled knee and measured trial (``make run`` makes them):
 ``results/demo/knee/knee.osim``, ``resources/demo/trials/knee_extension_kinematics.csv``,
 ``resources/demo/truth/ligament_properties.json``.
 
-Usage: ``.venv/bin/python benchmarks/calibration_demo.py [--speedup-points 64] [--skip-calibration]``
+Usage: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/calibration_demo.py [--speedup-points 64]
+[--skip-calibration] [--contact ef]``
 """
 
 from __future__ import annotations
@@ -35,8 +40,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--speedup-points", type=int, default=64, help="design size of the speed-up (the calibration's own: 64)")
     parser.add_argument("--skip-calibration", action="store_true", help="only the speed-up")
-    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "calibration_demo.json"))
+    parser.add_argument("--contact", choices=("config", "ef"), default="config",
+                        help="the config's contact (default), or every pair elastic foundation")
+    parser.add_argument("--out", default=None, help="JSON (default benchmarks/results/calibration_demo[_<contact>].json)")
     args = parser.parse_args(argv)
+    suffix = "" if args.contact == "config" else f"_{args.contact}"
+    args.out = args.out or str(REPO / "benchmarks" / "results" / f"calibration_demo{suffix}.json")
     missing = [str(p) for p in (KNEE, TRIAL, TRUTH) if not p.is_file()]
     if missing:
         print(f"calibration_demo: skipped, missing {', '.join(missing)} (run `make run` first)")
@@ -52,10 +61,12 @@ def main(argv=None) -> int:
 
     section = dict(yaml.safe_load((REPO / "config" / "config.yaml").read_text())["calibration"])
     section["workers"] = 2
+    if args.contact != "config":
+        section["contact"] = args.contact
     figures = {"settings": {k: section.get(k) for k in ("design_points", "refinement_calls", "batch", "contact",
                                                         "activation", "dofs", "weights")}}
     if not args.skip_calibration:
-        out = REPO / "benchmarks" / "results" / "calibration_demo"
+        out = REPO / "benchmarks" / "results" / f"calibration_demo{suffix}"
         start = time.perf_counter()
         qc = run_calibration(KNEE, TRIAL, None, out, section)
         figures["calibration_wall_s"] = time.perf_counter() - start

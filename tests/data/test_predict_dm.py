@@ -115,7 +115,9 @@ def test_controller_saturation_is_reported_in_qc_and_the_log(dm_dir, tmp_path, c
     pid = pd.read_csv(tmp_path / "out" / "pid.csv")
     assert qc["quadriceps_saturated_steps"] >= 2 and qc["quadriceps_saturated_steps"] == pid["quadriceps_saturated"].sum()
     assert np.allclose(pid.loc[pid["quadriceps_saturated"], "quadriceps_n"], 670.0)
-    assert "quadriceps controller saturated (limits -1000, 670" in caplog.text and "t = 0.8" in caplog.text
+    saturated_s = pid.loc[pid["quadriceps_saturated"], "time_s"]
+    assert "quadriceps controller saturated (limits -1000, 670" in caplog.text
+    assert f"t = {saturated_s.min():.2f}-{saturated_s.max():.2f} s" in caplog.text    # the log names their times
 
 
 def test_a_diverging_simulation_stops_with_its_last_state(dm_dir, tmp_path):

@@ -46,7 +46,8 @@ def test_demo_calibration_fits_within_the_noise(workdir):
 
 @pytest.mark.xfail(strict=True, reason="issue 5 open: with the demo trial's stated noise (0.3 mm / 0.3 deg, "
                    "calibration.measurement_noise) no reference strain's 95 % half-width is within its sd "
-                   "(0.023-0.25 at 9afa577), so none is shown identifiable and the recovery is not demonstrated")
+                   "(EF: 0.023-0.25 at 9afa577; FE by default, 1cf7dc3: the PCL pair 0.07-0.08, MCLs, MCLd and "
+                   "LCL not linear over +-1 sd), so none is shown identifiable and the recovery is not demonstrated")
 def test_demo_calibration_identifies_and_recovers_a_reference_strain(workdir):
     """Issue 5's recovery on the demo: at least one reference strain identifiable, all of them within 0.02."""
     validation = json.loads((workdir / "results" / "demo" / "calibration" / "validation.json").read_text())
@@ -68,9 +69,9 @@ def test_demo_lunge_prediction_against_the_truth(workdir):
     tracking within 1 deg, secondary kinematics within 1 mm / 1 deg RMS, TF contact within 5 % of
     its peak; every output file present, saturation reported."""
     out = workdir / "results" / "demo" / "prediction" / "lunge"
-    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json"):
-        assert (out / name).is_file(), name
-    assert list((out / "pressure").glob("*.ply"))
+    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json", "stress.csv"):
+        assert (out / name).is_file(), name                     # stress.csv: the default FE insert contact
+    assert list((out / "pressure").glob("*.ply")) and list((out / "stress").glob("*.vtu"))
     validation = json.loads((out / "validation.json").read_text())
     assert validation["tracking_within_limits"], validation["dofs"]
     assert validation["secondary_within_limits"], validation["dofs"]

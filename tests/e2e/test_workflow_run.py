@@ -167,9 +167,9 @@ def test_demo_lunge_prediction_runs_through(workdir):
     """The lunge prediction of the quick run: every output file, the tuning as configured,
     saturation reported, flexion tracked (within 1 deg RMS) and the validation written."""
     out = workdir / "results" / "demo" / "prediction" / "lunge"
-    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json"):
-        assert (out / name).is_file(), name
-    assert list((out / "pressure").glob("*.ply"))
+    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json", "stress.csv"):
+        assert (out / name).is_file(), name                     # stress.csv: the default FE insert contact
+    assert list((out / "pressure").glob("*.ply")) and list((out / "stress").glob("*.vtu"))
     qc = json.loads((out / "qc.json").read_text())
     assert qc["tuning_candidates"] == 4
     assert "quadriceps_saturated_steps" in qc and "rotation_saturated_steps" in qc
