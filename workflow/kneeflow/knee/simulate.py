@@ -3,6 +3,8 @@
 Each simulation is a sequence of quasi-static equilibria (:func:`~kneeflow.knee.equilibrium.solve_equilibrium`)
 at prescribed flexion angles, warm-started from the previous frames (Lagrange extrapolation in
 flexion through the last three), and returns a :class:`SimulationResult` with one row per frame.
+A frame that converged far from the last one (:data:`PLAUSIBLE_SLOPE_ROTATION` and neighbours) is
+re-approached from it in sub-steps, and the quasi-static path kept where the two differ (logged).
 """
 
 from __future__ import annotations
@@ -35,8 +37,10 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
     result = SimulationResult(name)
     previous: list[np.ndarray] = []
     n = len(flexions_rad)
-    jump_slope = np.array([JUMP_SLOPE_ROTATION if knee.osim.coordinates[c].motion_type == "rotational"
-                           else JUMP_SLOPE_TRANSLATION_M for c in knee.secondary])
+    rotational = np.array([knee.osim.coordinates[c].motion_type == "rotational" for c in knee.secondary])
+    jump_slope = np.where(rotational, JUMP_SLOPE_ROTATION, JUMP_SLOPE_TRANSLATION_M)
+    plausible_slope = np.where(rotational, PLAUSIBLE_SLOPE_ROTATION, PLAUSIBLE_SLOPE_TRANSLATION_M)
+    plausible_floor = np.where(rotational, PLAUSIBLE_FLOOR_RAD, PLAUSIBLE_FLOOR_M)
     for k, (flexion, loads, label) in enumerate(zip(flexions_rad, loads_per_frame, labels)):
         guess = _extrapolate([st.flexion_rad for st in result.states[-3:]], previous[-3:], flexion, jump_slope) \
             if previous else q_start
@@ -53,6 +57,9 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
             # extrapolation can overshoot at a contact or wrap change: continue from the last
             # solution in sub-steps of flexion, halved again where one fails
             state = _approach(knee, result.states[-1], flexion, loads, settings, depth=0)
+        if result.states and _implausible_step(state.q, result.states[-1].q, flexion - result.states[-1].flexion_rad,
+                                               plausible_slope, plausible_floor):
+            state = _continued(knee, name, k, result.states[-1], state, flexion, loads, settings, plausible_floor)
         elapsed = time.perf_counter() - start
         previous.append(state.q)
         result.states.append(state)
@@ -114,6 +121,43 @@ def _extrapolate(flexions: list[float], solutions: list[np.ndarray], flexion: fl
                 weight *= (flexion - fj) / (fi - fj)
         guess += weight * qi
     return guess
+
+
+#: a converged frame whose secondary coordinates moved from the last frame's by more than this
+#: slope times the flexion step plus this floor is re-approached from the last frame in sub-steps
+#: (:func:`_continued`): 1 deg per deg of flexion + 1 deg, 1 mm per deg + 1 mm. Newton from the
+#: last solution can land in a neighbouring well of a soft coordinate (the demo FE knee's internal
+#: rotation: +9.7 deg at 5 deg of flexion, then back to -0.7 deg at 15 deg, with every frame
+#: converged), which the quasi-static path, following its own well, does not visit.
+PLAUSIBLE_SLOPE_ROTATION = 1.0
+PLAUSIBLE_SLOPE_TRANSLATION_M = 0.001 / np.deg2rad(1.0)
+PLAUSIBLE_FLOOR_RAD = np.deg2rad(1.0)
+PLAUSIBLE_FLOOR_M = 0.001
+
+
+def _implausible_step(q: np.ndarray, q_last: np.ndarray, step_rad: float, slope: np.ndarray,
+                      floor: np.ndarray) -> bool:
+    """Whether any secondary coordinate moved by more than ``slope |step| + floor``."""
+    return bool(np.any(np.abs(q - q_last) > slope * abs(step_rad) + floor))
+
+
+def _continued(knee: KneeModel, name: str, k: int, last: KneeState, direct: KneeState, flexion: float,
+               loads: KneeLoads, settings: EquilibriumSettings, floor: np.ndarray) -> KneeState:
+    """The frame reached from ``last`` in sub-steps (:func:`_approach`) instead of the ``direct``
+    solve's far state, when the two differ (the quasi-static path stays in its well); ``direct``
+    when they agree (a real snap: the sub-steps jump too) or the sub-steps fail."""
+    try:
+        stepped = _approach(knee, last, flexion, loads, settings, depth=0)
+    except EquilibriumError:
+        return direct
+    moved = np.abs(direct.q - stepped.q)
+    if not np.any(moved > floor):
+        return direct
+    worst = int(np.argmax(moved / floor))
+    log.warning("%s frame %d: the direct solve jumped (%s %+.3g from the last frame); the sub-stepped path from "
+                "the last frame stays %.3g from it: kept", name, k + 1, knee.secondary[worst],
+                float(direct.q[worst] - last.q[worst]), float(stepped.q[worst] - last.q[worst]))
+    return stepped
 
 
 def _approach(knee: KneeModel, start: KneeState, flexion: float, loads: KneeLoads,
