@@ -16,6 +16,7 @@ def _config(tmp_path, upper):
     return {"subjects": str(tmp_path / "subjects.tsv"), "trials": str(tmp_path / "trials.tsv"),
             "segment": {},
             "calibration": {
+                "contact": "ef",          # a native knee's thin cartilage layers (config/README.md)
                 "derived_meshes": {"lenhart2015-R-femur-cartilage.stl": {
                     "offset_of": "lenhart2015-R-femur-subchondral-bone.stl", "offset_m": 0.002}},
                 "parameters": [{"bundle": "ACLam", "property": "reference_strain", "lower": -0.05, "upper": upper}],
