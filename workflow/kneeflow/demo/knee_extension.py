@@ -51,6 +51,7 @@ TRUE_REFERENCE_STRAIN_SHIFT = {"PCLal": 0.03, "PCLpm": -0.025, "MCLs": -0.02, "M
 TRUTH_CONTACT = {"tibiofemoral": "fe", "patellofemoral": "ef"}
 TRUTH_GRID_SPACING_M = 0.25e-3
 TRUTH_FE = {"mesh_size_m": 2.0e-3, "contact_mesh_size_m": 1.0e-3}
+TRUTH_EF = {"grid_spacing_m": TRUTH_GRID_SPACING_M}
 #: the trial's last flexion (deg; config ``demo.knee_extension_max_flexion_deg``). Past about
 #: 79.5 deg the truth knee with conservative (finite-element) contact has no equilibrium next to
 #: the previous frame's: its collaterals are slack, internal rotation is held by the insert's
@@ -97,15 +98,14 @@ def true_properties(knee) -> dict:
     return {b: nominal[b]["reference_strain"] + s for b, s in TRUE_REFERENCE_STRAIN_SHIFT.items()}
 
 
-def truth_knee(knee_osim, contact=None, fe_settings: dict | None = None, ef_settings: dict | None = None):
-    """The truth knee (module docstring, 1-2): the assembled knee with :data:`TRUTH_CONTACT`
-    (or ``contact``) and the hidden true reference strains; returns (knee, {bundle: strain})."""
+def truth_knee(knee_osim, contact: dict = TRUTH_CONTACT, fe_settings: dict = TRUTH_FE, ef_settings: dict = TRUTH_EF):
+    """The truth knee (module docstring, 1-2): the assembled knee with the truth's contact (or
+    the given one) and the hidden true reference strains; returns (knee, {bundle: strain})."""
     from ..calibrate.parameters import apply_parameters
     from ..knee.model import knee_from_osim
 
-    ef_settings = {"grid_spacing_m": TRUTH_GRID_SPACING_M, **(ef_settings or {})}
-    knee = knee_from_osim(knee_osim, contact=dict(contact or TRUTH_CONTACT), fe_settings=dict(fe_settings or TRUTH_FE),
-                          contact_settings=ef_settings)
+    knee = knee_from_osim(knee_osim, contact=dict(contact), fe_settings=dict(fe_settings),
+                          contact_settings=dict(ef_settings))
     truth = true_properties(knee)
     return apply_parameters(knee, {f"{b}.reference_strain": v for b, v in truth.items()}), truth
 
@@ -128,7 +128,7 @@ def generate_knee_extension(knee_osim, truth_sto, measured_csv, truth_csv, prope
     if max_flexion_deg is not None:
         keep = flexion <= np.deg2rad(max_flexion_deg) + 1e-12
         times, flexion = times[keep], flexion[keep]
-    ef_settings = {"grid_spacing_m": TRUTH_GRID_SPACING_M, **(ef_settings or {})}
+    ef_settings = {**TRUTH_EF, **(ef_settings or {})}
     knee, truth = truth_knee(knee_osim, contact, fe_settings, ef_settings)
     log.info("truth knee: passive extension %.0f -> %.0f deg, %d frames, contact %s",
              np.rad2deg(flexion[0]), np.rad2deg(flexion[-1]), len(flexion), contact)

@@ -51,15 +51,17 @@ def _solve_sequence(knee: KneeModel, name: str, flexions_rad, loads_per_frame, l
         defect = (2 * defects[1] - defects[0]) if len(defects) == 2 else (defects[0] if defects else None)
         try:
             state = solve_equilibrium(knee, flexion, guess, loads, settings, frozen_paths=frozen, path_defect=defect)
+            if result.states and _implausible_step(state.q, result.states[-1].q,
+                                                   flexion - result.states[-1].flexion_rad, plausible_slope,
+                                                   plausible_floor):
+                state = _continued(knee, name, k, result.states[-1], state, flexion, loads, settings, plausible_floor)
         except EquilibriumError:
             if guess is None or not previous:
                 raise
             # extrapolation can overshoot at a contact or wrap change: continue from the last
-            # solution in sub-steps of flexion, halved again where one fails
+            # solution in sub-steps of flexion, halved again where one fails (already the
+            # quasi-static path: not checked again)
             state = _approach(knee, result.states[-1], flexion, loads, settings, depth=0)
-        if result.states and _implausible_step(state.q, result.states[-1].q, flexion - result.states[-1].flexion_rad,
-                                               plausible_slope, plausible_floor):
-            state = _continued(knee, name, k, result.states[-1], state, flexion, loads, settings, plausible_floor)
         elapsed = time.perf_counter() - start
         previous.append(state.q)
         result.states.append(state)
