@@ -57,6 +57,28 @@ def test_applied_reference_strain_and_stiffness(dm_knee):
         apply_parameters(dm_knee, {"NOPE.stiffness": 1.0})
 
 
+def test_reference_strain_shifts_the_bundle_keeping_its_strands_pattern(dm_knee):
+    """DM's patellar tendon strands differ in reference strain (0.029-0.033): a bundle value
+    shifts them all by the same amount, and the nominal values reproduce the model exactly."""
+    from kneeflow.calibrate.parameters import apply_parameters, nominal_values
+
+    q = dm_knee.coordinate_matrix(dm_knee.osim.coordinates[dm_knee.flexion].default_value,
+                                  dm_knee.default_secondary()[None])
+    lengths = dm_knee.ligament_paths.lengths(q)[0]
+    before = dm_knee.strands.strains(lengths)
+    pt = dm_knee.strands.bundles["PT"]
+    assert np.ptp(before[pt]) > 1e-3                                 # a real within-bundle pattern
+    mean = nominal_values(dm_knee)["PT"]["reference_strain"]
+    shifted = apply_parameters(dm_knee, {"PT.reference_strain": mean + 0.01})
+    np.testing.assert_allclose(shifted.strands.strains(lengths)[pt], before[pt] + 0.01, atol=1e-12)
+    nominal = apply_parameters(dm_knee, {f"{b}.reference_strain": v["reference_strain"]
+                                         for b, v in nominal_values(dm_knee).items()})
+    np.testing.assert_allclose(nominal.strands.slack_length_m, dm_knee.strands.slack_length_m, rtol=1e-11)
+    # a moved bundle keeps each strand's own reference strain
+    moved = apply_parameters(dm_knee, {"PT.tibial_offset_ap_m": 0.002})
+    np.testing.assert_allclose(moved.strands.strains(moved.ligament_paths.lengths(q)[0])[pt], before[pt], atol=1e-12)
+
+
 def test_attachment_offsets_move_the_bundle_along_the_bone_axis(dm_knee):
     from kneeflow.calibrate.parameters import apply_parameters, nominal_values, parameter_space
 

@@ -51,3 +51,18 @@ def test_bundle_names_and_bundle_properties():
     assert forces["LCL"] == pytest.approx(ligament_force(0.041, 0.041 / 1.02, 50.0))
     with pytest.raises(KeyError, match="unknown ligament bundle 'ACL'"):
         strands.with_bundle_properties(ref, stiffness_n={"ACL": 1.0})
+
+
+def test_bundle_reference_strain_keeps_the_strands_deviations():
+    """Strands of one bundle at 0.04 and 0.06 (mean 0.05): the bundle set to 0.08 puts them at 0.07
+    and 0.09; a given pattern (strains before an attachment move) is used instead of the current."""
+    strands = StrandSet(["MCLs1", "MCLs2"], ["MCLs", "MCLs"], [100.0, 100.0], [0.05, 0.05], 0.06)
+    ref = np.array([0.052, 0.053])
+    new = strands.with_bundle_properties(ref, reference_strain={"MCLs": 0.08})
+    np.testing.assert_allclose(new.strains(ref), [0.07, 0.09], atol=1e-14)
+    assert new.reference_strains(ref)["MCLs"] == pytest.approx(0.08)
+    pattern = np.array([0.01, 0.03])                        # deviations -0.01, +0.01 as well
+    moved = np.array([0.054, 0.055])
+    np.testing.assert_allclose(strands.with_bundle_properties(moved, reference_strain={"MCLs": 0.08},
+                                                              strain_pattern=pattern).strains(moved),
+                               [0.07, 0.09], atol=1e-14)

@@ -5,9 +5,12 @@ A parameter is one property of one ligament bundle:
 * ``stiffness``: the bundle's total Blankevoort stiffness k (N per unit strain; the sum over its
   strands, shared in proportion to their current k, :meth:`StrandSet.with_bundle_properties`);
 * ``reference_strain``: the bundle's strain e_ref at the knee's reference pose (its default
-  coordinates), setting every strand's slack length l0 = l_ref / (1 + e_ref) (Blankevoort et al.
-  1991; DESIGN.md "The knee model"). Bounds may be given as a stretch ratio l_ref / l0 (Ali et al.
-  2020 quote 0.85-1.15 for ACLam): ``reference_stretch`` in config is converted, e = stretch - 1.
+  coordinates), the mean over its strands. Every strand keeps its own deviation from the mean in
+  the model: strand i gets l0_i = l_ref,i / (1 + e_ref + d_i) (Blankevoort et al. 1991; DESIGN.md
+  "The knee model"), so the whole bundle's reference strain shifts and the nominal value is the
+  model itself (:meth:`StrandSet.with_bundle_properties`). Bounds may be given as a stretch ratio
+  l_ref / l0 (Ali et al. 2020 quote 0.85-1.15 for ACLam): ``reference_stretch`` in config is
+  converted, e = stretch - 1.
 * ``femoral_offset_ap_mm`` / ``tibial_offset_ap_mm``: the bundle's femoral (tibial) attachments
   moved along that bone's anterior (body X) axis, bounds in mm in config, metres inside
   (``femoral_offset_ap_m``); nominal 0. Reference strains are taken after the move, so a moved
@@ -146,17 +149,19 @@ def apply_parameters(knee, values: dict[str, float]):
     if unknown:
         raise InputError(None, f"parameters {', '.join(unknown)}", "bundles of the knee "
                          f"({', '.join(knee.strands.bundles)})")
+    q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
+    # each strand's reference strain before any move: the within-bundle pattern that is kept
+    pattern = knee.strands.strains(knee.ligament_paths.lengths(q)[0])
     if any(v != 0.0 for v in offsets.values()):
-        # a moved bundle keeps its reference strain unless that is given too
+        # a moved bundle keeps its reference strains unless its reference strain is given too
         before = nominal_values(knee)
         for bundle, _ in offsets:
             strain.setdefault(bundle, before[bundle]["reference_strain"])
         knee = _moved_attachments(knee, offsets)
     if not stiffness and not strain:
         return knee
-    q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
     lengths = knee.ligament_paths.lengths(q)[0]
-    return replace(knee, strands=knee.strands.with_bundle_properties(lengths, stiffness, strain))
+    return replace(knee, strands=knee.strands.with_bundle_properties(lengths, stiffness, strain, pattern))
 
 
 def _moved_attachments(knee, offsets: dict):

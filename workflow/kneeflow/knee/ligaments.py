@@ -66,6 +66,11 @@ def ligament_energy(length_m, slack_length_m, stiffness_n, transition_strain=TRA
     return slack * np.where(e <= 0.0, 0.0, np.where(e < et, toe, linear))
 
 
+#: strand reference strains of one bundle closer than this to their mean are one uniform value
+#: (:meth:`StrandSet.with_bundle_properties`)
+UNIFORM_STRAIN_TOLERANCE = 1e-12
+
+
 def slack_length_from_reference_strain(reference_length_m, reference_strain):
     """l0 = l_ref / (1 + e_ref) (m): the slack length giving strain ``reference_strain`` at ``l_ref``."""
     return np.asarray(reference_length_m, dtype=float) / (1.0 + np.asarray(reference_strain, dtype=float))
@@ -124,9 +129,17 @@ class StrandSet:
         return {b: f[..., idx].sum(axis=-1) for b, idx in self.bundles.items()}
 
     def with_bundle_properties(self, reference_lengths_m: np.ndarray, stiffness_n: dict | None = None,
-                               reference_strain: dict | None = None) -> "StrandSet":
+                               reference_strain: dict | None = None,
+                               strain_pattern: np.ndarray | None = None) -> "StrandSet":
         """A copy with per-bundle total stiffness (N/strain, split over the strands in proportion to
-        their current stiffness) and per-bundle reference strain at ``reference_lengths_m``.
+        their current stiffness) and per-bundle reference strain at ``reference_lengths_m`` (m).
+
+        A bundle's reference strain is the mean over its strands; each strand keeps its deviation
+        from that mean in ``strain_pattern`` ((n_strands,) strains; default: the current strains at
+        ``reference_lengths_m``), so a model whose strands of one bundle differ in reference strain
+        (lenhart2015.osim's ACLpl: -0.12 to +0.03) keeps that recruitment pattern, shifted, and the
+        bundle's nominal value reproduces the model exactly. Deviations below
+        :data:`UNIFORM_STRAIN_TOLERANCE` count as zero (a uniform bundle stays exactly uniform).
         """
         k = self.stiffness_n.copy()
         l0 = self.slack_length_m.copy()
@@ -136,9 +149,13 @@ class StrandSet:
             share = self.stiffness_n[idx] / self.stiffness_n[idx].sum() if self.stiffness_n[idx].sum() > 0 \
                 else np.full(idx.size, 1.0 / idx.size)
             k[idx] = float(value) * share
+        reference_lengths_m = np.asarray(reference_lengths_m, dtype=float)
+        pattern = self.strains(reference_lengths_m) if strain_pattern is None else np.asarray(strain_pattern, float)
         for b, value in (reference_strain or {}).items():
             idx = _bundle_indices(groups, b)
-            l0[idx] = slack_length_from_reference_strain(np.asarray(reference_lengths_m)[idx], value)
+            deviation = pattern[idx] - pattern[idx].mean()
+            deviation[np.abs(deviation) < UNIFORM_STRAIN_TOLERANCE] = 0.0
+            l0[idx] = slack_length_from_reference_strain(reference_lengths_m[idx], value + deviation)
         return StrandSet(list(self.names), list(self.bundle), k, l0, self.transition_strain)
 
     def reference_strains(self, reference_lengths_m: np.ndarray) -> dict[str, float]:
