@@ -29,7 +29,7 @@ trial under assumed extensor loads, to show how far loading can move the predict
 
 Also written: the measured elastic-minus-passive AP and IE in 5 deg flexion bins (the loading
 effect the data show). Elsewhere the calibration's loading (its JSON's ``loads``: 2 % activation,
-gravity off or in the seated posture).
+gravity off or supine).
 Writes ``benchmarks/results/lenhart_elastic_loading.json``.
 
 Usage: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/lenhart_elastic_loading.py [--stride 3]``
@@ -47,7 +47,7 @@ from dataclasses import replace
 import numpy as np
 
 from figures import write_figures
-from lenhart_setup import LENHART, REPO, add_calibration_argument, available, calibrated_knee
+from lenhart_setup import LENHART, REPO, add_calibration_argument, available, calibrated_knee, calibrated_values
 
 CARTILAGE_MM = 2.0
 SHANK_LEVER_M = 0.4
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     if found is None:
         return 0
     calibration, knee, trial_loads = found
-    calibrated = {p["name"]: p["calibrated"] for p in calibration["parameters"]}
+    calibrated = calibrated_values(calibration)
     from kneeflow.calibrate.measured import read_measured_kinematics
     from kneeflow.calibrate.trial import kinematic_error, model_kinematics, simulate_trial
     from kneeflow.knee.simulate import SimulationResult

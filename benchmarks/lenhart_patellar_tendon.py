@@ -10,7 +10,7 @@ tendon's line of action, against the measurement, with the calibrated parameters
 * measured: the model's ``PT*`` strand attachments (patella and tibia) placed on the measured
   patella and tibia poses of the ``*_body_transformations.sto`` record;
 * model: the same attachments on the calibrated model's solved poses of the same frames (loads
-  as the calibration's JSON records them: 2 % activation, gravity off or seated).
+  as the calibration's JSON records them: 2 % activation, gravity off or supine).
 
 Per frame: the tendon's sagittal angle in the tibial Grood & Suntay frame (deg; the mean of the
 strands' patella-minus-tibia vectors, atan2(anterior, superior): positive when the tendon leans
@@ -38,7 +38,7 @@ import warnings
 import numpy as np
 
 from figures import write_figures
-from lenhart_setup import LENHART, REPO, add_calibration_argument, available, calibrated_knee
+from lenhart_setup import LENHART, REPO, add_calibration_argument, available, calibrated_knee, calibrated_values
 
 CARTILAGE_MM = 2.0          # calibration_lenhart.py's
 TENDON_PREFIX = "PT"
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     if found is None:
         return 0
     calibration, knee, trial_loads = found
-    calibrated = {p["name"]: p["calibrated"] for p in calibration["parameters"]}
+    calibrated = calibrated_values(calibration)
     from kneeflow.calibrate.measured import read_body_poses, read_measured_kinematics
     from kneeflow.calibrate.trial import simulate_trial
 

@@ -63,6 +63,11 @@ def calibrated_loads(calibration: dict):
                       posture=dict(recorded.get("posture") or {}))
 
 
+def calibrated_values(calibration: dict) -> dict[str, float]:
+    """A ``calibration_lenhart.json``'s calibrated parameters ({name: value}, SI)."""
+    return {p["name"]: p["calibrated"] for p in calibration["parameters"]}
+
+
 def add_calibration_argument(parser) -> None:
     """The follow-on benchmarks' ``--calibration``: a calibration_lenhart.py JSON."""
     parser.add_argument("--calibration", default=str(CALIBRATION),
@@ -84,7 +89,7 @@ def calibrated_knee(calibration_path, benchmark: str, cartilage_mm: float = 2.0)
     from kneeflow.knee.spec import cached_knee
 
     calibration = json.loads(calibration_path.read_text())
-    calibrated = {p["name"]: p["calibrated"] for p in calibration["parameters"]}
     loads = calibrated_loads(calibration)
-    knee = knee_in_posture(apply_parameters(cached_knee(lenhart_spec(cartilage_mm)), calibrated), loads.posture)
+    knee = knee_in_posture(apply_parameters(cached_knee(lenhart_spec(cartilage_mm)), calibrated_values(calibration)),
+                           loads.posture)
     return calibration, knee, loads
