@@ -67,7 +67,9 @@ rule demo_knee_extension:
         "logs/demo/demo_knee_extension.log",
     benchmark:
         "benchmarks/results/demo/demo_knee_extension.tsv"
-    threads: 1
+    # the truth knee's distance grids (built once, then cached) on both cores; the simulation
+    # single-threaded (workflow/scripts/demo_knee_extension.py)
+    threads: 2
     conda:
         "../envs/knee.yaml"
     script:

@@ -6,7 +6,7 @@ import trimesh
 
 from scipy import ndimage
 
-from kneeflow.geometry import CubicDistanceField, SignedDistanceGrid, SurfaceQuery
+from kneeflow.geometry import CubicDistanceField, SignedDistanceGrid, SurfaceQuery, build_threads
 
 
 def _sphere_grid(band_m=2e-3):
@@ -23,6 +23,21 @@ def test_values_near_the_surface_are_signed_distances():
     values = grid(directions * radii[:, None])
     # trilinear error ~ h^2 / (8 R) plus the faceting of the icosphere (~4 um)
     np.testing.assert_allclose(values, radii - 0.02, atol=3e-5)
+
+
+def test_threaded_builds_give_the_same_numbers():
+    """Signed distances in blocks on 3 threads equal the serial ones bit for bit, and a grid built
+    inside ``build_threads(2)`` equals the one built on one thread."""
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.02)
+    points = np.random.default_rng(1).uniform(-0.025, 0.025, size=(5003, 3))
+    query = SurfaceQuery(mesh)
+    serial = query.signed_distance(points)
+    np.testing.assert_array_equal(query.signed_distance(points, workers=3, chunk=700), serial)
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.02)
+    one = SignedDistanceGrid(mesh, spacing_m=0.7e-3, band_m=2e-3)   # about 145 000 exact nodes: 3 blocks
+    with build_threads(2):
+        two = SignedDistanceGrid(mesh, spacing_m=0.7e-3, band_m=2e-3)
+    np.testing.assert_array_equal(two.values_m, one.values_m)
 
 
 def _prism(outline_xy, triangles, height_m):

@@ -6,12 +6,28 @@ trochlea) and the knee model (signed distance fields for contact). Plain trimesh
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import os
 
 import numpy as np
 import trimesh
 
 from .kernels import tricubic_bspline_lookup, trilinear_lookup
+
+
+_BUILD_THREADS = contextvars.ContextVar("kneeflow_geometry_build_threads", default=1)
+
+
+@contextlib.contextmanager
+def build_threads(threads: int):
+    """Within the block, :class:`SignedDistanceGrid` builds use ``threads`` threads (default 1;
+    a rule passes its ``threads``). The numbers do not depend on it."""
+    token = _BUILD_THREADS.set(max(1, int(threads)))
+    try:
+        yield
+    finally:
+        _BUILD_THREADS.reset(token)
 
 
 def closest_point_on_triangles(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -162,8 +178,10 @@ class SurfaceQuery:
             face[start:start + chunk] = index[rows, pick]
         return closest, face, distance
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Distance (m) to the surface, negative inside (behind the surface).
+    def signed_distance(self, points: np.ndarray, workers: int = 1, chunk: int = 50000) -> np.ndarray:
+        """Distance (m) to the surface, negative inside (behind the surface); blocks of ``chunk``
+        points on ``workers`` threads (the same numbers for any ``workers``: each point is
+        computed alone).
 
         The side is that of the angle-weighted pseudo-normal of the face, edge or vertex of the
         original mesh holding the closest point (:func:`angle_weighted_pseudo_normals`): exact for
@@ -173,11 +191,20 @@ class SurfaceQuery:
         feature's pseudo-normal.
         """
         points = np.asarray(points, dtype=float)
-        closest, face, distance = self.closest(points)
         if not hasattr(self, "_pseudo_normals"):
             self._pseudo_normals = angle_weighted_pseudo_normals(self.source)
             self._source_triangles = np.asarray(self.source.triangles, dtype=float)
             self._source_faces = np.asarray(self.source.faces)
+        if workers > 1 and len(points) > chunk:
+            from concurrent.futures import ThreadPoolExecutor
+
+            blocks = [points[start:start + chunk] for start in range(0, len(points), chunk)]
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                return np.concatenate(list(pool.map(lambda block: self._signed_distance(block, chunk), blocks)))
+        return self._signed_distance(points, chunk)
+
+    def _signed_distance(self, points: np.ndarray, chunk: int) -> np.ndarray:
+        closest, face, distance = self.closest(points, chunk)
         face_normal, edge_normal, vertex_normal = self._pseudo_normals
         source = self.source_face[face]
         bary = trimesh.triangles.points_to_barycentric(self._source_triangles[source], closest)
@@ -257,10 +284,12 @@ class SignedDistanceGrid:
     connected region of such nodes), so the field stays 1-Lipschitz at the nodes. Lookups (:meth:`__call__`) are vectorised and O(1) per point;
     points outside the grid read the nearest grid value plus their distance to the grid. Trilinear interpolation of a distance
     field errs by about spacing^2 / (8 R) for a surface of radius R (0.5 mm, R = 20 mm: 1.6 um).
+    The exact distances are computed on ``workers`` threads (default: those of :func:`build_threads`, else 1); the
+    values do not depend on it.
     """
 
     def __init__(self, mesh: trimesh.Trimesh, spacing_m: float = 0.5e-3, margin_m: float = 3e-3,
-                 band_m: float = 6e-3, bounds_m: np.ndarray | None = None):
+                 band_m: float = 6e-3, bounds_m: np.ndarray | None = None, workers: int | None = None):
         if spacing_m <= 0 or margin_m < 0 or band_m <= 0:
             raise ValueError("spacing_m and band_m must be positive, margin_m non-negative")
         self.spacing_m = float(spacing_m)
@@ -278,7 +307,8 @@ class SignedDistanceGrid:
         # band; they get exact distances
         near = _near_points_mask(self.origin_m, self.spacing_m, self.shape, query.mesh.triangles_center,
                                  self.band_m + query.max_edge_m)
-        values[near] = np.clip(query.signed_distance(nodes[near]), -self.band_m, self.band_m)
+        workers = _BUILD_THREADS.get() if workers is None else int(workers)
+        values[near] = np.clip(query.signed_distance(nodes[near], workers=workers), -self.band_m, self.band_m)
         # the far nodes form regions separated by the band, each wholly inside or outside the
         # surface: one exact signed distance per region gives its sign
         from scipy import ndimage

@@ -10,13 +10,15 @@ from typing import Callable
 from .errors import InputError
 
 
-def run_rule(snakemake, body: Callable[[], object]) -> None:
-    """Run ``body`` with logging into ``snakemake.log[0]`` and BLAS threads = rule threads.
+def run_rule(snakemake, body: Callable[[], object], blas_threads: int | None = None) -> None:
+    """Run ``body`` with logging into ``snakemake.log[0]`` and BLAS threads = rule threads, or
+    ``blas_threads`` (1: rules whose threads are worker processes or threads of their own, and
+    whose numbers must not depend on the thread count: multithreaded BLAS changes last digits).
 
     An :class:`InputError` is written as one line to the log and to stderr and the job fails,
     so Snakemake removes its outputs (nothing partial stays looking complete).
     """
-    threads = str(getattr(snakemake, "threads", 1))
+    threads = str(blas_threads if blas_threads is not None else getattr(snakemake, "threads", 1))
     for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[variable] = threads
     try:

@@ -1,20 +1,14 @@
 """Rule predict: the load-controlled prediction of one trial (thin wrapper of
 kneeflow.predict.stage.run_prediction). The rule's threads are the gain tuning's worker
 processes, each single-threaded (BLAS too)."""
-import os
-
 from kneeflow.predict.stage import run_prediction
 from kneeflow.snakemake_support import run_rule
 
 
 def main():
-    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[variable] = "1"
-    from threadpoolctl import threadpool_limits
-    threadpool_limits(1)
     params = snakemake.input.get("params", None)
     run_prediction(snakemake.input.knee, params, snakemake.input.targets, snakemake.params.loads,
                    snakemake.params.out, dict(snakemake.params.section), workers=int(snakemake.threads))
 
 
-run_rule(snakemake, main)  # noqa: F821 (snakemake is injected by the script directive)
+run_rule(snakemake, main, blas_threads=1)  # noqa: F821 (snakemake is injected by the script directive)
