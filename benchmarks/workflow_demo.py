@@ -37,7 +37,9 @@ REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"
 TARGET_WALL_S = 15 * 60.0
 #: outputs with no wall-time field: equal digests mean the same numbers
-DIGESTED = ("results/demo/calibration/kinematics.csv", "results/demo/calibration/sensitivity.csv",
+DIGESTED = ("results/demo/knee/knee.osim", "results/demo/ms/lunge/ik.csv", "results/demo/ms/lunge/id.csv",
+            "results/demo/ms/lunge/muscle_forces.csv", "results/demo/calibration/calibrated.yaml",
+            "results/demo/calibration/kinematics.csv", "results/demo/calibration/sensitivity.csv",
             "results/demo/calibration/identifiability.csv", "results/demo/prediction/lunge/kinematics.csv",
             "results/demo/prediction/lunge/forces.csv", "results/demo/prediction/lunge/pid.csv",
             "resources/demo/trials/knee_extension_kinematics.csv", "resources/demo/trials/lunge_knee_kinematics.csv")
