@@ -28,7 +28,7 @@ def test_interpolated_loads_mix_key_by_key_in_a_fixed_order():
 
 
 def test_interpolated_loads_do_not_depend_on_string_hashing():
-    """The same mix, in two interpreters with different hash seeds: the same keys in the same order."""
+    """The same mix in three interpreters with different hash seeds: the same keys in the same order."""
     code = ("from kneeflow.knee.equilibrium import KneeLoads; from kneeflow.predict.load_controlled import "
             f"_interpolated; a = KneeLoads(muscle_tension_n=dict.fromkeys({MUSCLES[:6]!r}, 1.0)); "
             f"b = KneeLoads(muscle_tension_n=dict.fromkeys({MUSCLES[3:]!r}, 2.0)); "

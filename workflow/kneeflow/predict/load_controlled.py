@@ -247,9 +247,8 @@ def loaded_start(knee, flexion_rad: float, loads: KneeLoads, shares: dict, flexo
 
 def _interpolated(a: KneeLoads, b: KneeLoads, w: float) -> KneeLoads:
     """(1 - w) a + w b, key by key (a key missing on one side counts as 0), in a's key order then
-    b's new keys: never a set's order, which changes with each process's string hashing, and with
-    it the order the forces are summed in (so the last digits, here amplified into a different
-    prediction: a fresh-folder run of the workflow differed from the same inputs run again)."""
+    b's new keys; not a set's order, which follows the process's string hashing and would change
+    the order the loads are summed in, so the last digits of the prediction."""
     def mix(x: dict, y: dict) -> dict:
         return {k: (1 - w) * x.get(k, 0.0) + w * y.get(k, 0.0) for k in dict.fromkeys([*x, *y])}
     return replace(b, muscle_tension_n=mix(a.muscle_tension_n, b.muscle_tension_n),
