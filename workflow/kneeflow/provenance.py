@@ -44,6 +44,14 @@ def cpu_dispatch() -> dict:
             "NPY_DISABLE_CPU_FEATURES": os.environ.get("NPY_DISABLE_CPU_FEATURES")}
 
 
+def blas_threads() -> dict[str, int]:
+    """Thread count of each BLAS library loaded (``{"openblas": 1}``): it changes the last digits
+    of results (``kneeflow`` gives BLAS one thread unless the user set a count)."""
+    from threadpoolctl import threadpool_info
+
+    return {info["internal_api"]: info["num_threads"] for info in threadpool_info() if info["user_api"] == "blas"}
+
+
 def provenance(config: Mapping[str, Any] | None = None,
                inputs: Mapping[str, str | os.PathLike | None] | None = None) -> dict:
     """The provenance block: package version, config used, input checksums."""
@@ -57,6 +65,7 @@ def provenance(config: Mapping[str, Any] | None = None,
         "python": platform.python_version(),
         "numpy": np.__version__,
         "cpu": cpu_dispatch(),
+        "blas_threads": blas_threads(),
         "config": to_jsonable(dict(config or {})),
         "inputs": files,
     }
