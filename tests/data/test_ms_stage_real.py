@@ -61,7 +61,8 @@ def test_model_marker_absent_from_the_trial_is_named(dm_dir):
     from kneeflow.ms.stage import MSSettings, musculoskeletal_analysis
 
     model = parse_osim(dm_dir / "DM.osim")
-    markers = read_trc(dm_dir / "motion" / "DM_ngait_tmf_slow1.trc")
+    with pytest.warns(UserWarning, match="no valid sample"):       # the trial's empty markers, named
+        markers = read_trc(dm_dir / "motion" / "DM_ngait_tmf_slow1.trc")
     kept = [n for n in markers.names if n != "R_Asis"]
     with pytest.raises(InputError, match="R.Asis|R_Asis"):
         musculoskeletal_analysis(model, markers.select(kept), None, MSSettings(time_range_s=(1.0, 1.1)))
