@@ -28,11 +28,12 @@ def design_and_refinement_wall_s(phases: dict, workers: int = 2) -> float:
 
 
 def write_figures(path, figures: dict, echo: bool = True) -> Path:
-    """Write ``figures`` to ``path`` (folders made), with the machine's CPU dispatch
-    (``cpu``: what changes last digits between machines), and print it when ``echo``."""
-    from kneeflow.provenance import cpu_dispatch, to_jsonable
+    """Write ``figures`` to ``path`` (folders made), with the machine's CPU dispatch and BLAS
+    threads (``cpu``, ``blas_threads``: what changes last digits), and print it when ``echo``."""
+    from kneeflow.provenance import blas_threads, cpu_dispatch, to_jsonable
 
-    figures = {**figures, "cpu": figures.get("cpu", cpu_dispatch())}
+    figures = {**figures, "cpu": figures.get("cpu", cpu_dispatch()),
+               "blas_threads": figures.get("blas_threads", blas_threads())}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(to_jsonable(figures), indent=2)
