@@ -78,6 +78,19 @@ def test_bad_bounds_are_one_clear_error(lenhart, tmp_path, capsys):
     assert not (tmp_path / "out" / "doe.csv").exists()
 
 
+def test_workers_flag_overrides_the_config_and_is_checked(lenhart, tmp_path, capsys):
+    from kneeflow.cli import main
+
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))                     # workers: 1
+    code = main(["calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
+                 "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
+                 "--workers", "0", "--out", str(tmp_path / "out"), "--config", str(config)])
+    assert code == 2
+    assert "calibration.workers: expected an integer >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "doe.csv").exists()
+
+
 def test_knee_simulate_with_calibrated_parameters(lenhart, tmp_path):
     """`kneeflow knee simulate` runs another trial (elastic) with a calibrated.yaml."""
     from kneeflow.cli import main

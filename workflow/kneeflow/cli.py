@@ -130,6 +130,8 @@ def _cmd_calibrate(args) -> dict:
     from .calibrate.stage import run_calibration
 
     section = dict(_read_config(args.config).get("calibration", {}))
+    if args.workers is not None:
+        section["workers"] = args.workers
     qc = run_calibration(args.knee, args.trial, args.loads, args.out, section, geometry_dir=args.geometry)
     return {k: qc[k] for k in ("best_objective", "initial", "evaluations", "failed", "wall_s")}
 
@@ -251,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (time_s, <muscle>_N), or 'none' "
                                                      "(muscles at calibration.activation)")
     cal.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
+    cal.add_argument("--workers", type=int, help="processes for the design and the refinement (default: the "
+                                                 "config's calibration.workers, else 1; the numbers do not "
+                                                 "depend on it)")
     cal.add_argument("--out", required=True, help="output folder (doe.csv, calibrated.yaml, sensitivity.csv, "
                                                    "kinematics.csv, qc.json)")
     cal.add_argument("--config", help="YAML config; its 'calibration:' section is used")
