@@ -25,6 +25,7 @@ The workflow's rules set their own count (``snakemake_support.run_rule``).
 """
 
 import os as _os
+import sys as _sys
 
 #: numpy's (>= 2.3) run-time dispatch targets switched off: those needing AVX-512; the AVX2 and
 #: FMA3 target (``X86_V3``) stays. Names numpy does not know are ignored (an ImportWarning).
@@ -36,7 +37,7 @@ BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THR
 if not any(_os.environ.get(_variable) for _variable in BLAS_THREAD_VARIABLES):
     for _variable in BLAS_THREAD_VARIABLES:
         _os.environ[_variable] = "1"
-    if "numpy" in __import__("sys").modules:     # BLAS already loaded: the variables come too late
+    if "numpy" in _sys.modules:                 # BLAS already loaded: the variables come too late
         from threadpoolctl import threadpool_limits as _threadpool_limits
 
         _threadpool_limits(1, user_api="blas")
