@@ -7,6 +7,7 @@ import os
 import sys
 from typing import Callable
 
+from . import BLAS_THREAD_VARIABLES
 from .errors import InputError
 
 
@@ -18,15 +19,12 @@ def run_rule(snakemake, body: Callable[[], object], blas_threads: int | None = N
     An :class:`InputError` is written as one line to the log and to stderr and the job fails,
     so Snakemake removes its outputs (nothing partial stays looking complete).
     """
-    threads = str(blas_threads if blas_threads is not None else getattr(snakemake, "threads", 1))
-    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[variable] = threads
-    try:
-        from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-        threadpool_limits(int(threads))
-    except ImportError:
-        pass
+    threads = str(blas_threads if blas_threads is not None else getattr(snakemake, "threads", 1))
+    for variable in BLAS_THREAD_VARIABLES:
+        os.environ[variable] = threads
+    threadpool_limits(int(threads))
     log_path = snakemake.log[0] if len(snakemake.log) else None
     handlers = [logging.StreamHandler(sys.stderr)]
     if log_path:
