@@ -68,6 +68,10 @@ def test_finite_element_passive_flexion_writes_stress(dm_dir, tmp_path):
     assert "<UnstructuredGrid>" in vtu and 'Name="von_mises_pa"' in vtu
     forces = pd.read_csv(tmp_path / "forces.csv")
     assert forces["knee_contact_total_N"].iloc[0] == pytest.approx(397.0, rel=0.1)   # EF: 397 N at 0 deg
+    # the insert's medial and lateral compartments, as with elastic foundation
+    np.testing.assert_allclose(forces["knee_contact_medial_N"] + forces["knee_contact_lateral_N"],
+                               forces["knee_contact_total_N"], rtol=0.05)
+    assert (forces["knee_contact_medial_N"] > 0).all() and (forces["knee_contact_lateral_N"] > 0).all()
 
 
 def test_anterior_drawer_moves_the_tibia_forward_monotonically(dm_dir):

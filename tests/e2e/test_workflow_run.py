@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from conftest import QUICK_CONFIG as QUICK, SNAKEMAKE, run_quick_workflow
@@ -175,6 +176,10 @@ def test_demo_lunge_prediction_runs_through(workdir):
     assert qc["tuning_candidates"] == 4
     assert qc["contact"] == {"knee_contact": "fe", "pf_contact": "ef"}     # the calibration's model
     assert "quadriceps_saturated_steps" in qc and "rotation_saturated_steps" in qc
+    # TF medial, lateral and total contact, with the FE insert as with elastic foundation
+    forces = pd.read_csv(out / "forces.csv")
+    np.testing.assert_allclose(forces["knee_contact_medial_N"] + forces["knee_contact_lateral_N"],
+                               forces["knee_contact_total_N"], rtol=0.05)
     validation = json.loads((out / "validation.json").read_text())
     assert {"tracking_within_limits", "secondary_within_limits", "tf_contact"} <= set(validation)
     assert validation["dofs"]["flexion"]["rms"] <= 1.0, validation["dofs"]

@@ -138,6 +138,24 @@ def test_force_balance_and_fields():
     assert u[:, 2].min() == pytest.approx(-DELTA, rel=0.05)   # the surface under the sphere follows it
 
 
+def test_compartments_split_the_reporting_triangles():
+    """A pair's medial and lateral compartments (a plane through the sphere's axis) take each of
+    the finite-element model's reporting triangles once; their forces add up to the total and,
+    the load being symmetric about the plane, are equal halves (to the mesh's asymmetry)."""
+    from kneeflow.knee.model import ContactPair
+
+    model, result = _model("P2", 0.35e-3), _solved("P2", 0.35e-3)
+    pair = ContactPair("knee_contact", "tibia", "femur", np.eye(4), np.eye(4), model,
+                       lateral_axis=np.array([1.0, 0.0, 0.0]), split_point=np.zeros(3))
+    parts = pair.compartments()
+    assert set(parts) == {"total", "medial", "lateral"}
+    assert parts["medial"].shape == (len(model.triangles),) and np.all(parts["medial"] ^ parts["lateral"])
+    medial, lateral = (result.summary(parts[k])["force_n"] for k in ("medial", "lateral"))
+    assert medial + lateral == pytest.approx(result.summary()["force_n"], rel=1e-9)
+    assert medial == pytest.approx(lateral, rel=0.05)
+    np.testing.assert_array_equal(model.normals, model.triangle_normal)
+
+
 def test_p2_avoids_locking_at_nu_046():
     """At nu = 0.46 (UHMWPE) P1 tetrahedra lock (far too stiff), P2 stay within 5 % of Hertz's force."""
     p1 = _hertz_errors(_model("P1", 0.35e-3, 0.46).evaluate(np.eye(4)), 0.46)

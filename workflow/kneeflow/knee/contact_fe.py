@@ -897,6 +897,22 @@ class FiniteElementContact:
                              triangle_area_m2=self.triangle_area_m2, triangle_centre_m=self.triangle_centre_m,
                              extra={"node_pressure_pa": pressure, "nodal_force_sum_n": nodal.sum(axis=0)})
 
+    # ---------------------------------------------------------------- the casting surface
+
+    @property
+    def centres_m(self) -> np.ndarray:
+        """Centres (m, casting frame) of the reporting triangles, the rows of every result's
+        per-triangle arrays: the name :class:`~kneeflow.knee.contact.ElasticFoundationContact`
+        gives its casting triangles', so that a pair's medial/lateral compartments
+        (:meth:`~kneeflow.knee.model.ContactPair.compartments`) and the model checks
+        (:mod:`~kneeflow.knee.validate`) treat both kinds alike."""
+        return self.triangle_centre_m
+
+    @property
+    def normals(self) -> np.ndarray:
+        """Outward unit normals (casting frame) of the reporting triangles (as :attr:`centres_m`)."""
+        return self.triangle_normal
+
     # ---------------------------------------------------------------- fields of a solved pose
 
     def _pressure_of(self, result) -> np.ndarray:
