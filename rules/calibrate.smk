@@ -56,3 +56,30 @@ rule calibrate:
         "../envs/knee.yaml"
     script:
         "../workflow/scripts/calibrate.py"
+
+
+rule calibration_figures:
+    # reviewer figures from the calibration's tables: the calibration space (measured, initial,
+    # calibrated and cruciate-deficient kinematics), the convergence and the sensitivity
+    input:
+        kinematics="results/{subject}/calibration/kinematics.csv",
+        doe="results/{subject}/calibration/doe.csv",
+        sensitivity="results/{subject}/calibration/sensitivity.csv",
+    output:
+        space=report("results/{subject}/calibration/figures/calibration_space.png", category="Calibration",
+                     caption="../workflow/report/calibration_space.rst"),
+        convergence=report("results/{subject}/calibration/figures/convergence.png", category="Calibration",
+                           caption="../workflow/report/calibration_convergence.rst"),
+        sensitivity=report("results/{subject}/calibration/figures/sensitivity.png", category="Calibration",
+                           caption="../workflow/report/calibration_sensitivity.rst"),
+    params:
+        subject="{subject}",
+    log:
+        "logs/{subject}/calibration_figures.log",
+    benchmark:
+        "benchmarks/results/{subject}/calibration_figures.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/calibration_figures.py"

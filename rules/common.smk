@@ -97,15 +97,19 @@ def all_targets():
         if "calibration_trial" in SUBJECTS[sid]:
             targets += expand("results/{subject}/calibration/{name}", subject=sid,
                               name=["doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
-                                    "identifiable_combinations.csv", "kinematics.csv", "qc.json"])
+                                    "identifiable_combinations.csv", "kinematics.csv", "qc.json",
+                                    "figures/calibration_space.png", "figures/convergence.png",
+                                    "figures/sensitivity.png"])
             if sid == "demo" and SUBJECTS[sid]["calibration_trial"] == DEMO_KNEE_EXTENSION:
                 targets.append("results/demo/calibration/validation.json")
         if "prediction_trial" in SUBJECTS[sid]:
             trial = SUBJECTS[sid]["prediction_trial"]
             targets += expand("results/{subject}/prediction/{trial}/{name}", subject=sid, trial=trial,
-                              name=["gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json"])
+                              name=["gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json",
+                                    "figures/tracking.png", "figures/kinematics.png", "figures/loads.png"])
             if sid == "demo" and SUBJECTS[sid]["prediction_targets"] == DEMO_LUNGE:
-                targets.append("results/demo/prediction/lunge/validation.json")
+                targets += ["results/demo/prediction/lunge/validation.json",
+                            "results/demo/prediction/lunge/figures/validation.png"]
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
                 targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)

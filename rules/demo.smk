@@ -138,8 +138,10 @@ rule demo_prediction_validation:
         truth_kinematics="resources/demo/truth/lunge_knee_kinematics.csv",
         truth_forces="resources/demo/truth/lunge_knee_forces.csv",
     output:
-        report("results/demo/prediction/lunge/validation.json", category="Prediction",
-               caption="../workflow/report/prediction_validation.rst"),
+        summary=report("results/demo/prediction/lunge/validation.json", category="Prediction",
+                       caption="../workflow/report/prediction_validation.rst"),
+        figure=report("results/demo/prediction/lunge/figures/validation.png", category="Prediction",
+                      caption="../workflow/report/prediction_validation_figure.rst"),
     params:
         # the issue's limits: RMS of AP, ML, SI (mm) and VV, flexion, IE (deg); TF contact / peak
         translation_mm=1.0,

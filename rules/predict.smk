@@ -25,3 +25,29 @@ rule predict:
         "../envs/knee.yaml"
     script:
         "../workflow/scripts/predict.py"
+
+
+rule prediction_figures:
+    # reviewer figures from the prediction's tables: PID tracking, secondary kinematics, forces
+    input:
+        pid="results/{subject}/prediction/{trial}/pid.csv",
+        kinematics="results/{subject}/prediction/{trial}/kinematics.csv",
+        forces="results/{subject}/prediction/{trial}/forces.csv",
+    output:
+        tracking=report("results/{subject}/prediction/{trial}/figures/tracking.png", category="Prediction",
+                        caption="../workflow/report/prediction_tracking.rst"),
+        kinematics=report("results/{subject}/prediction/{trial}/figures/kinematics.png", category="Prediction",
+                          caption="../workflow/report/prediction_kinematics.rst"),
+        loads=report("results/{subject}/prediction/{trial}/figures/loads.png", category="Prediction",
+                     caption="../workflow/report/prediction_loads.rst"),
+    params:
+        trial="{subject} {trial}",
+    log:
+        "logs/{subject}/prediction_figures_{trial}.log",
+    benchmark:
+        "benchmarks/results/{subject}/prediction_figures_{trial}.tsv"
+    threads: 1
+    conda:
+        "../envs/knee.yaml"
+    script:
+        "../workflow/scripts/prediction_figures.py"

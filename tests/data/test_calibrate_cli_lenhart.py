@@ -32,6 +32,8 @@ def test_calibrate_writes_every_file(lenhart, tmp_path):
                  "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
                  "--out", str(out), "--config", str(config)])
     assert code == 0
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["calibration_space.png", "convergence.png",
+                                                                    "sensitivity.png"]
     doe = pd.read_csv(out / "doe.csv")
     phases = list(doe["phase"])
     # one polish step of the one parameter: the best point again, its Jacobian column, two trial steps

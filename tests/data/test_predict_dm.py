@@ -78,6 +78,7 @@ def test_cli_runs_and_reports_bad_input(dm_dir, tmp_path, capsys):
     assert main(["-q", "predict", "--knee", str(dm_dir / "DM.osim"), "--params", "none", "--trial", str(trial),
                  "--loads", str(trial), "--out", str(tmp_path / "out"), "--config", str(config)]) == 0
     assert (tmp_path / "out" / "pid.csv").is_file()
+    assert {p.name for p in (tmp_path / "out" / "figures").iterdir()} == {"tracking.png", "kinematics.png", "loads.png"}
     assert main(["-q", "predict", "--knee", str(tmp_path / "no.osim"), "--params", "none", "--trial", str(trial),
                  "--loads", str(trial), "--out", str(tmp_path / "out2")]) == 2
     assert "no.osim" in capsys.readouterr().err

@@ -114,8 +114,6 @@ def test_demo_trials_through_the_musculoskeletal_stage(workdir):
     """The demo's three trials run in the default workflow; IK within 2 deg RMS of the generator's truth."""
     from kneeflow.ms.motion_io import read_storage
 
-    import pandas as pd
-
     for trial in ("static", "knee_extension", "lunge"):
         out = workdir / "results" / "demo" / "ms" / trial
         for name in ("ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint_reactions.csv", "qc.json"):
@@ -143,11 +141,10 @@ def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
     """The calibration of the quick run: the configured design, refinement and polish; the best
     objective below the model's initial one; every reference strain rated identifiable or not;
     the validation against the hidden truth written."""
-    import pandas as pd
-
     out = workdir / "results" / "demo" / "calibration"
     for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
-                 "identifiable_combinations.csv", "kinematics.csv", "qc.json"):
+                 "identifiable_combinations.csv", "kinematics.csv", "qc.json",
+                 "figures/calibration_space.png", "figures/convergence.png", "figures/sensitivity.png"):
         assert (out / name).is_file(), name
     qc = json.loads((out / "qc.json").read_text())
     assert qc["best_objective"] < qc["initial"]["objective"], qc
@@ -169,7 +166,8 @@ def test_demo_lunge_prediction_runs_through(workdir):
     """The lunge prediction of the quick run: every output file, the tuning as configured,
     saturation reported, flexion tracked (within 1 deg RMS) and the validation written."""
     out = workdir / "results" / "demo" / "prediction" / "lunge"
-    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json", "stress.csv"):
+    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json", "stress.csv",
+                 "figures/tracking.png", "figures/kinematics.png", "figures/loads.png", "figures/validation.png"):
         assert (out / name).is_file(), name                     # stress.csv: the default FE insert contact
     assert list((out / "pressure").glob("*.ply")) and list((out / "stress").glob("*.vtu"))
     qc = json.loads((out / "qc.json").read_text())

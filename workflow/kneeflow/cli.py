@@ -133,7 +133,8 @@ def _cmd_calibrate(args) -> dict:
     if args.workers is not None:
         section["workers"] = args.workers
     qc = run_calibration(args.knee, args.trial, args.loads, args.out, section, geometry_dir=args.geometry)
-    return {k: qc[k] for k in ("best_objective", "initial", "evaluations", "failed", "wall_s")}
+    summary = {k: qc[k] for k in ("best_objective", "initial", "evaluations", "failed", "wall_s")}
+    return summary | _plot(args.out)
 
 
 def _cmd_predict(args) -> dict:
@@ -142,7 +143,30 @@ def _cmd_predict(args) -> dict:
     section = dict(_read_config(args.config).get("prediction", {}))
     qc = run_prediction(args.knee, args.params, args.trial, args.loads, args.out, section,
                         geometry_dir=args.geometry, workers=args.workers)
-    return {k: qc[k] for k in ("tracking", "gains", "steps", "tuning_failed", "wall_s")}
+    summary = {k: qc[k] for k in ("tracking", "gains", "steps", "tuning_failed", "wall_s")}
+    return summary | _plot(args.out)
+
+
+def _plot(folder, out=None) -> dict:
+    """The reviewer figures of a calibration (``doe.csv``) or prediction (``pid.csv``) folder."""
+    folder = Path(folder)
+    if (folder / "doe.csv").is_file():
+        from .calibrate.figures import write_calibration_figures
+
+        written = write_calibration_figures(folder, out)
+    elif (folder / "pid.csv").is_file():
+        from .predict.figures import write_prediction_figures
+
+        written = write_prediction_figures(folder, out)
+    else:
+        raise InputError(folder, "results folder", "a calibration folder (doe.csv, kinematics.csv, sensitivity.csv) "
+                         "or a prediction folder (pid.csv, kinematics.csv, forces.csv)",
+                         "no such folder" if not folder.is_dir() else "neither doe.csv nor pid.csv")
+    return {"figures": [str(p) for p in written]}
+
+
+def _cmd_plot(args) -> dict:
+    return _plot(args.folder, args.out)
 
 
 def _cmd_osim(args) -> dict:
@@ -257,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "config's calibration.workers, else 1; the numbers do not "
                                                  "depend on it)")
     cal.add_argument("--out", required=True, help="output folder (doe.csv, calibrated.yaml, sensitivity.csv, "
-                                                   "kinematics.csv, qc.json)")
+                                                   "kinematics.csv, qc.json, figures/)")
     cal.add_argument("--config", help="YAML config; its 'calibration:' section is used")
     cal.set_defaults(func=_cmd_calibrate)
 
@@ -272,9 +296,15 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
     pred.add_argument("--workers", type=int, default=1, help="processes for the gain tuning")
     pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, forces.csv, pid.csv, "
-                                                    "pressure/, qc.json)")
+                                                    "pressure/, qc.json, figures/)")
     pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")
     pred.set_defaults(func=_cmd_predict)
+
+    plot = sub.add_parser("plot", help="reviewer figures (PNG) of a calibration or prediction folder; "
+                                       "calibrate and predict write them too")
+    plot.add_argument("folder", help="the output folder of kneeflow calibrate or kneeflow predict")
+    plot.add_argument("--out", help="where the figures go (default: FOLDER/figures)")
+    plot.set_defaults(func=_cmd_plot)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
     osim.add_argument("model", help="OpenSim 4.x model file")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..figures import pyplot, save_png
 from ..imaging.volume import Volume
 
 #: Outline colours per label name (matplotlib colour names).
@@ -17,11 +18,7 @@ LABEL_COLOURS = {"femur": "tab:orange", "tibia": "tab:green", "patella": "tab:re
 def segmentation_overview(volume: Volume, labels: np.ndarray, names: dict[int, str], centre_m: np.ndarray,
                           path: str | os.PathLike, window_hu=(-200.0, 1600.0)) -> Path:
     """Write a PNG of the voxel-axis slices through ``centre_m`` (m) with each label's outline."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     centre = np.clip(np.round(volume.world_to_index(np.asarray(centre_m)[None])[0]).astype(int), 0,
                      np.array(volume.shape) - 1)
     spacing_mm = volume.spacing_m * 1e3
@@ -45,8 +42,4 @@ def segmentation_overview(volume: Volume, labels: np.ndarray, names: dict[int, s
     handles = [plt.Line2D([], [], color=LABEL_COLOURS.get(n, "yellow"), label=n) for _, n in sorted(names.items())]
     figure.legend(handles=handles, loc="lower center", ncol=len(handles), frameon=False)
     figure.tight_layout(rect=(0, 0.06, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=90)
-    plt.close(figure)
-    return path
+    return save_png(figure, path, dpi=90)
