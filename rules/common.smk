@@ -101,7 +101,7 @@ def all_targets():
                                     "figures/calibration_space.png", "figures/convergence.png",
                                     "figures/sensitivity.png"])
             if sid == "demo" and SUBJECTS[sid]["calibration_trial"] == DEMO_KNEE_EXTENSION:
-                targets.append("results/demo/calibration/validation.json")
+                targets += ["results/demo/calibration/validation.json", "results/demo/calibration/figures/recovery.png"]
         if "prediction_trial" in SUBJECTS[sid]:
             trial = SUBJECTS[sid]["prediction_trial"]
             targets += expand("results/{subject}/prediction/{trial}/{name}", subject=sid, trial=trial,

@@ -85,8 +85,10 @@ rule demo_calibration_validation:
         combinations="results/demo/calibration/identifiable_combinations.csv",
         truth="resources/demo/truth/ligament_properties.json",
     output:
-        report("results/demo/calibration/validation.json", category="Calibration",
-               caption="../workflow/report/calibration_validation.rst"),
+        summary=report("results/demo/calibration/validation.json", category="Calibration",
+                       caption="../workflow/report/calibration_validation.rst"),
+        figure=report("results/demo/calibration/figures/recovery.png", category="Calibration",
+                      caption="../workflow/report/calibration_recovery.rst"),
     params:
         tolerance=0.02,
     log:

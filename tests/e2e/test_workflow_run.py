@@ -144,7 +144,8 @@ def test_demo_calibration_runs_through_and_lowers_the_objective(workdir):
     out = workdir / "results" / "demo" / "calibration"
     for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv", "identifiability.csv",
                  "identifiable_combinations.csv", "kinematics.csv", "qc.json",
-                 "figures/calibration_space.png", "figures/convergence.png", "figures/sensitivity.png"):
+                 "figures/calibration_space.png", "figures/convergence.png", "figures/sensitivity.png",
+                 "figures/recovery.png"):
         assert (out / name).is_file(), name
     qc = json.loads((out / "qc.json").read_text())
     assert qc["best_objective"] < qc["initial"]["objective"], qc

@@ -14,7 +14,8 @@ TRUTH = {"reference_strain": {"PCLal": 0.01, "LCL": 0.09},
 
 
 def _calibrated(pcl, lcl, ap, ie):
-    return {"parameters": {"PCLal.reference_strain": {"value": pcl, "nominal": -0.02, "sd": 0.02},
+    return {"parameters": {"PCLal.reference_strain": {"value": pcl, "nominal": -0.02, "sd": 0.02, "lower": -0.08,
+                                                      "upper": 0.04},
                            "LCL.reference_strain": {"value": lcl, "nominal": 0.06, "sd": 0.02},
                            "LCL.stiffness": {"value": 2400.0, "nominal": 2400.0, "sd": 500.0}},
             "rms": {"ap_rms_mm": ap, "ie_rms_deg": ie}, "dofs": ["ap", "ie"], "weights": {"ap": 1.0, "ie": 1.0}}
@@ -46,6 +47,7 @@ def test_recovery_follows_the_calibrations_identifiability_and_reports_the_fit_a
     assert pcl["identifiable"] and pcl["recovered"] and pcl["error"] == pytest.approx(0.005)
     assert pcl["objective_rise_at_1sd"] == [0.5, 0.2] and pcl["correlated_with"] == "LCL.reference_strain"
     assert not lcl["identifiable"] and not lcl["recovered"] and lcl["error_within_half_width"]   # 0.04 <= 0.05
+    assert (pcl["lower"], pcl["upper"]) == (-0.08, 0.04) and lcl["lower"] is None     # bounds, when recorded
     assert out["parameters"]["LCL.stiffness"]["true"] == 2400.0             # the truth keeps the atlas stiffness
     assert not out["parameters"]["LCL.stiffness"]["identifiable"]
     assert out["identifiable"] == ["PCLal.reference_strain"] and out["identifiable_recovered"] is True

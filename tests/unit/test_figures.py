@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kneeflow.calibrate.figures import _runs, calibration_space_figure, write_calibration_figures
+from kneeflow.calibrate.figures import _runs, calibration_space_figure, recovery_figure, write_calibration_figures
 from kneeflow.errors import InputError
 from kneeflow.figures import save_png
 from kneeflow.knee.kinematics import GS_COLUMNS
@@ -106,6 +106,26 @@ def test_prediction_figures_are_written_and_the_truth_drawn(tmp_path):
     kinematics_figure(kinematics, alone)
     kinematics_figure(kinematics, against, truth=truth)
     assert _drawn_pixels(against) > _drawn_pixels(alone)         # the truth's lines and the RMS titles
+
+
+def test_recovery_figure_draws_each_parameter_on_its_own_axis(tmp_path):
+    """Strains and a stiffness (N) in one summary: one row each; a summary without parameters is an error."""
+    import matplotlib.image
+
+    recovery = {"tolerance": 0.02, "parameters": {
+        "PCLal.reference_strain": {"true": 0.01, "calibrated": 0.0, "nominal": -0.02, "lower": -0.08, "upper": 0.04,
+                                   "identifiable": True, "half_width_95": 0.01},
+        "MCLs.reference_strain": {"true": 0.03, "calibrated": 0.002, "nominal": 0.05, "lower": -0.01, "upper": 0.11,
+                                  "identifiable": False, "half_width_95": 0.87},
+        "LCL.stiffness": {"true": None, "calibrated": 2600.0, "nominal": 2400.0, "lower": 1000.0, "upper": 4000.0,
+                          "identifiable": False, "half_width_95": None}}}
+    one = recovery_figure({"tolerance": 0.02, "parameters": dict(list(recovery["parameters"].items())[:1])},
+                          tmp_path / "one.png")
+    three = recovery_figure(recovery, tmp_path / "three.png")
+    assert matplotlib.image.imread(three).shape[0] > matplotlib.image.imread(one).shape[0]     # a row per parameter
+    with pytest.raises(InputError, match="parameters"):
+        recovery_figure({"parameters": {}}, tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
 
 
 def test_a_missing_column_names_the_file(tmp_path):

@@ -7,7 +7,9 @@
 * :func:`convergence_figure` (``doe.csv``): every evaluation's objective by phase (design,
   refinement, polish), failures marked, and the best so far.
 * :func:`sensitivity_figure` (``sensitivity.csv``): the change of each DOF's RMS at -1 and +1 sd
-  of each parameter.
+  of each parameter;
+* :func:`recovery_figure` (a known truth's recovery, the demo's ``validation.json``): calibrated
+  values with their 95 % half-widths against the truth, the nominal values and the bounds.
 """
 
 from __future__ import annotations
@@ -141,6 +143,46 @@ def sensitivity_figure(sensitivity: pd.DataFrame, path: str | os.PathLike, title
     axes[0, -1].legend(frameon=False)
     figure.suptitle(title or "Sensitivity of the fit at ±1 sd of each parameter")
     figure.tight_layout()
+    return save_png(figure, path)
+
+
+def recovery_figure(recovery: dict, path: str | os.PathLike, title: str = "") -> Path:
+    """PNG of a known truth's recovery (the demo's ``validation.json``,
+    :func:`kneeflow.calibrate.recovery.calibration_recovery`): one row per parameter (each on its
+    own axis: stiffnesses, strains and offsets have their own units) with its bounds, nominal
+    (literature) value, the truth with the +-``tolerance`` band, and the calibrated value with its
+    linearised 95 % half-width (blue when identifiable, grey otherwise)."""
+    parameters = recovery.get("parameters") or {}
+    if not parameters:
+        raise InputError(None, "parameters", "the recovery summary of each calibrated parameter", "none")
+    tolerance = float(recovery.get("tolerance", 0.0))
+    plt = pyplot()
+    figure, axes = plt.subplots(len(parameters), 1, figsize=(10, 0.9 * len(parameters) + 1.6), squeeze=False)
+    for ax, (name, entry) in zip(axes[:, 0], parameters.items()):
+        if entry.get("lower") is not None and entry.get("upper") is not None:
+            ax.axvspan(entry["lower"], entry["upper"], color="0.92", label="bounds")
+            margin = 0.25 * (entry["upper"] - entry["lower"])    # a wider half-width runs off the axis
+            ax.set_xlim(entry["lower"] - margin, entry["upper"] + margin)
+        if entry.get("true") is not None:
+            ax.axvspan(entry["true"] - tolerance, entry["true"] + tolerance, color="tab:green", alpha=0.25,
+                       label=f"truth ±{tolerance:g}")
+            ax.plot(entry["true"], 0, "D", color="tab:green", label="truth")
+        ax.plot(entry["nominal"], 0, "|", color="black", markersize=16, markeredgewidth=2, label="nominal")
+        identifiable = bool(entry.get("identifiable"))
+        half_width = entry.get("half_width_95")
+        ax.errorbar(entry["calibrated"], 0, xerr=None if half_width is None else half_width, fmt="o", capsize=4,
+                    color="tab:blue" if identifiable else "tab:gray",
+                    label="calibrated (identifiable)" if identifiable else "calibrated (not identifiable)")
+        ax.set_yticks([0], [name])
+        ax.set_ylim(-1, 1)
+        ax.grid(alpha=0.3, axis="x")
+    handles = {}
+    for ax in axes[:, 0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    figure.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), frameon=False, fontsize=9)
+    figure.suptitle(title or "Recovery of the hidden truth: calibrated ±95 % half-width")
+    figure.tight_layout(rect=(0, 0.06, 1, 1))
     return save_png(figure, path)
 
 

@@ -113,6 +113,8 @@ def calibration_recovery(calibrated: dict, sensitivity: pd.DataFrame, identifiab
         error = None if true is None else float(entry["value"]) - true
         parameters[name] = {
             "true": true, "calibrated": float(entry["value"]), "nominal": float(entry["nominal"]),
+            "lower": float(entry["lower"]) if "lower" in entry else None,
+            "upper": float(entry["upper"]) if "upper" in entry else None,
             "error": error, "identifiable": bool(row["identifiable"]),
             "half_width_95": float(row["half_width_95"]), "standard_error": float(row["standard_error"]),
             "standard_error_alone": float(row["standard_error_alone"]),
