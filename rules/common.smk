@@ -112,7 +112,8 @@ def all_targets():
                             "results/demo/prediction/lunge/figures/validation.png"]
         for (trial_subject, trial) in TRIALS:
             if trial_subject == sid:
-                targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial, name=MS_OUTPUTS)
+                targets += expand("results/{subject}/ms/{trial}/{name}", subject=sid, trial=trial,
+                                  name=MS_OUTPUTS + ["figures/overview.png"])
     return targets
 
 

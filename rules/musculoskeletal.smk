@@ -26,3 +26,27 @@ rule musculoskeletal:
         "../envs/musculoskeletal.yaml"
     script:
         "../workflow/scripts/musculoskeletal.py"
+
+
+rule ms_figures:
+    # reviewer figure of one trial from its tables: sagittal angles and moments, muscles, knee reaction
+    input:
+        ik="results/{subject}/ms/{trial}/ik.csv",
+        id="results/{subject}/ms/{trial}/id.csv",
+        forces="results/{subject}/ms/{trial}/muscle_forces.csv",
+        reactions="results/{subject}/ms/{trial}/joint_reactions.csv",
+    output:
+        report("results/{subject}/ms/{trial}/figures/overview.png", category="Musculoskeletal",
+               caption="../workflow/report/ms_overview.rst"),
+    params:
+        side=lambda wc: subject(wc)["side"],
+        title="{subject} {trial}: kinematics, moments, muscle forces, knee reaction",
+    log:
+        "logs/{subject}/ms_figures_{trial}.log",
+    benchmark:
+        "benchmarks/results/{subject}/ms_figures_{trial}.tsv"
+    threads: 1
+    conda:
+        "../envs/musculoskeletal.yaml"
+    script:
+        "../workflow/scripts/ms_figures.py"

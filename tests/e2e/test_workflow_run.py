@@ -116,7 +116,8 @@ def test_demo_trials_through_the_musculoskeletal_stage(workdir):
 
     for trial in ("static", "knee_extension", "lunge"):
         out = workdir / "results" / "demo" / "ms" / trial
-        for name in ("ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint_reactions.csv", "qc.json"):
+        for name in ("ik.csv", "id.csv", "muscle_forces.csv", "activations.csv", "joint_reactions.csv", "qc.json",
+                     "figures/overview.png"):
             assert (out / name).is_file(), (trial, name)
         ik = pd.read_csv(out / "ik.csv")
         truth = read_storage(workdir / "resources" / "demo" / "trials" / "truth" / f"{trial}_coordinates.sto")

@@ -13,6 +13,7 @@ from kneeflow.calibrate.figures import _runs, calibration_space_figure, recovery
 from kneeflow.errors import InputError
 from kneeflow.figures import save_png
 from kneeflow.knee.kinematics import GS_COLUMNS
+from kneeflow.ms.figures import write_trial_overview
 from kneeflow.predict.figures import force_groups, kinematics_figure, write_prediction_figures
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -173,4 +174,29 @@ def test_plot_command(tmp_path):
     empty.mkdir()
     run = subprocess.run([str(kneeflow_cli), "plot", str(empty)], capture_output=True, text=True)
     assert run.returncode == 2 and "Traceback" not in run.stderr
-    assert run.stderr.strip().count("\n") == 0 and "neither doe.csv nor pid.csv" in run.stderr
+    assert run.stderr.strip().count("\n") == 0 and "none of doe.csv, pid.csv, ik.csv" in run.stderr
+
+
+def _ms_trial_folder(folder: Path) -> Path:
+    t = np.linspace(0.0, 1.0, 11)
+    pd.DataFrame({"time_s": t, "hip_flex_r_rad": 0.5 * t, "knee_flex_r_rad": t, "ankle_flex_r_rad": -0.2 * t,
+                  "knee_flex_l_rad": 0 * t}).to_csv(folder / "ik.csv", index=False)
+    pd.DataFrame({"time_s": t, "hip_flex_r_moment_Nm": -30 * t, "knee_flex_r_moment_Nm": 40 * t,
+                  "ankle_flex_r_moment_Nm": -20 * t}).to_csv(folder / "id.csv", index=False)
+    pd.DataFrame({"time_s": t, "vasmed_r_N": 300 * t, "soleus_r_N": 500 * t, "vasmed_l_N": 900 * t}).to_csv(
+        folder / "muscle_forces.csv", index=False)
+    pd.DataFrame({"time_s": t, "tf_total_N": 1500 * t, "tf_medial_N": 900 * t, "tf_lateral_N": 600 * t}).to_csv(
+        folder / "joint_reactions.csv", index=False)
+    return folder
+
+
+def test_musculoskeletal_overview(tmp_path):
+    folder = _ms_trial_folder(tmp_path)
+    path = write_trial_overview(folder, tmp_path / "figures" / "overview.png", side="right", title="synthetic")
+    assert path.read_bytes()[:8] == PNG_SIGNATURE and _drawn_pixels(path) > 0.02
+    with pytest.raises(InputError, match="side"):
+        write_trial_overview(folder, tmp_path / "x.png", side="both")
+    (folder / "joint_reactions.csv").write_text("t,x\n0,1\n")
+    with pytest.raises(InputError, match=r"joint_reactions\.csv: column time_s"):
+        write_trial_overview(folder, tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()

@@ -147,10 +147,15 @@ def _cmd_predict(args) -> dict:
     return summary | _plot(args.out)
 
 
-def _plot(folder, out=None) -> dict:
-    """The reviewer figures of a calibration (``doe.csv``) or prediction (``pid.csv``) folder."""
+def _plot(folder, out=None, side: str = "right") -> dict:
+    """The reviewer figures of a calibration (``doe.csv``), prediction (``pid.csv``) or
+    musculoskeletal trial (``ik.csv``; its ``side``) folder."""
     folder = Path(folder)
-    if (folder / "doe.csv").is_file():
+    if (folder / "ik.csv").is_file() and (folder / "id.csv").is_file():
+        from .ms.figures import write_trial_overview
+
+        written = [write_trial_overview(folder, Path(out or folder / "figures") / "overview.png", side=side)]
+    elif (folder / "doe.csv").is_file():
         from .calibrate.figures import write_calibration_figures
 
         written = write_calibration_figures(folder, out)
@@ -159,14 +164,15 @@ def _plot(folder, out=None) -> dict:
 
         written = write_prediction_figures(folder, out)
     else:
-        raise InputError(folder, "results folder", "a calibration folder (doe.csv, kinematics.csv, sensitivity.csv) "
-                         "or a prediction folder (pid.csv, kinematics.csv, forces.csv)",
-                         "no such folder" if not folder.is_dir() else "neither doe.csv nor pid.csv")
+        raise InputError(folder, "results folder", "a calibration folder (doe.csv, kinematics.csv, sensitivity.csv), "
+                         "a prediction folder (pid.csv, kinematics.csv, forces.csv) or a musculoskeletal trial "
+                         "folder (ik.csv, id.csv, muscle_forces.csv, joint_reactions.csv)",
+                         "no such folder" if not folder.is_dir() else "none of doe.csv, pid.csv, ik.csv")
     return {"figures": [str(p) for p in written]}
 
 
 def _cmd_plot(args) -> dict:
-    return _plot(args.folder, args.out)
+    return _plot(args.folder, args.out, args.side)
 
 
 def _cmd_osim(args) -> dict:
@@ -300,10 +306,13 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")
     pred.set_defaults(func=_cmd_predict)
 
-    plot = sub.add_parser("plot", help="reviewer figures (PNG) of a calibration or prediction folder; "
-                                       "calibrate and predict write them too")
-    plot.add_argument("folder", help="the output folder of kneeflow calibrate or kneeflow predict")
+    plot = sub.add_parser("plot", help="reviewer figures (PNG) of a calibration, prediction or musculoskeletal "
+                                       "trial folder; calibrate and predict write them too")
+    plot.add_argument("folder", help="the output folder of kneeflow calibrate, kneeflow predict or a trial of "
+                                     "kneeflow ms")
     plot.add_argument("--out", help="where the figures go (default: FOLDER/figures)")
+    plot.add_argument("--side", choices=("right", "left"), default="right",
+                      help="the leg drawn for a musculoskeletal trial (default: right)")
     plot.set_defaults(func=_cmd_plot)
 
     osim = sub.add_parser("osim", help="read an OpenSim .osim model and print what kneeflow imports from it")
