@@ -45,6 +45,7 @@ def test_calibration_rule_and_rerun_on_a_bound_change(repo, dm_dir, tmp_path):
     assert all((out / name).is_file() for name in ("doe.csv", "calibrated.yaml", "sensitivity.csv",
                                                    "identifiability.csv", "kinematics.csv", "qc.json"))
     assert (tmp_path / "logs" / "lenhart" / "calibrate.log").is_file()
+    assert (out / "figures" / "calibration_space.png").is_file()       # ACL- and PCL-deficient runs drawn too
     calibrated = yaml.safe_load((out / "calibrated.yaml").read_text())
     assert calibrated["contact"] == {"tf_contact": "ef", "pf_contact": "ef"}
     fallback = "tf_contact: elastic foundation, not the finite elements its role's (or the default) entry asks for"
@@ -56,4 +57,4 @@ def test_calibration_rule_and_rerun_on_a_bound_change(repo, dm_dir, tmp_path):
     text = edited.stdout + edited.stderr
     stats = text.split("Job stats:")[1].split("total")[0]
     jobs = {line.split()[0] for line in stats.splitlines()[3:] if line.strip()}
-    assert jobs == {"calibration_design", "calibrate", "all"}, text[-2000:]
+    assert jobs == {"calibration_design", "calibrate", "calibration_figures", "all"}, text[-2000:]   # what depends on it
