@@ -111,8 +111,11 @@ def test_muscle_forces_table(tmp_path):
     assert frame.muscle_tension_n == {"vasmed_r": pytest.approx(150.0)}
     assert frame.muscle_activation == {"recfem_r": 0.01}          # a knee muscle without a tension
     pd.DataFrame({"time_s": [0.0, 1.0], "vasmed_r_N": [100.0, -3.0]}).to_csv(path, index=False)
-    with pytest.raises(InputError, match="vasmed_r_N: expected finite, non-negative"):
+    with pytest.raises(InputError, match=r"vasmed_r_N: expected finite, non-negative.*-3\.0 at time 1 s \(row 3\)"):
         read_muscle_forces(path)
+    # a static-optimisation solution's round-off below zero (the demo's muscle_forces.csv: -7e-17 N) is zero
+    pd.DataFrame({"time_s": [0.0, 1.0], "vasmed_r_N": [100.0, -7e-17]}).to_csv(path, index=False)
+    assert read_muscle_forces(path).muscle_tension_n["vasmed_r"].tolist() == [100.0, 0.0]
     pd.DataFrame({"t": [0.0, 1.0], "vasmed_r_N": [1.0, 2.0]}).to_csv(path, index=False)
     with pytest.raises(InputError, match="column time_s"):
         read_muscle_forces(path)

@@ -52,9 +52,15 @@ class TrialLoads:
                          tibia_moment_nm=np.asarray(self.tibia_moment_nm, float))
 
 
+#: tensions (N) this far below zero are the round-off of a static-optimisation solution (the
+#: musculoskeletal stage's own muscle_forces.csv holds values such as -7e-17 N) and read as zero
+TENSION_ROUNDOFF_N = 1e-6
+
+
 def read_muscle_forces(path: str | os.PathLike, **kwargs) -> TrialLoads:
     """Muscle tensions from a ``time_s``, ``<muscle>_N`` CSV (the musculoskeletal stage's
-    ``muscle_forces.csv``); ``kwargs`` set the other :class:`TrialLoads` fields."""
+    ``muscle_forces.csv``); ``kwargs`` set the other :class:`TrialLoads` fields. Values within
+    :data:`TENSION_ROUNDOFF_N` below zero read as zero."""
     path = Path(path)
     frame = read_time_table(path, "loads", "an existing muscle_forces.csv (time_s, <muscle>_N columns)")
     time_s = frame["time_s"].to_numpy(float)
@@ -63,10 +69,13 @@ def read_muscle_forces(path: str | os.PathLike, **kwargs) -> TrialLoads:
         if not column.endswith("_N"):
             continue
         values = pd.to_numeric(frame[column], errors="coerce").to_numpy(float)
-        if not np.all(np.isfinite(values)) or np.any(values < 0):
+        bad = ~np.isfinite(values) | (values < -TENSION_ROUNDOFF_N)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
             raise InputError(path, f"column {column}", "finite, non-negative muscle tensions (N)",
-                             "negative or missing values")
-        tension[column[:-2]] = values
+                             f"{frame[column].iloc[row]} at time {time_s[row]:g} s (row {row + 2}), "
+                             f"{int(bad.sum())} such value(s)")
+        tension[column[:-2]] = np.maximum(values, 0.0)
     if not tension:
         raise InputError(path, "muscle columns", "<muscle>_N columns of tensions (N)", "none")
     return TrialLoads(time_s=time_s, muscle_tension_n=tension, source=str(path), **kwargs)
