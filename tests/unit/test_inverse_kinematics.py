@@ -495,7 +495,7 @@ def _static(model, n=20, seed=None, noise=0.0):
     return _trial(model, _full(model, q), noise=noise, seed=seed or 0), q
 
 
-def test_scaling_recovers_a_uniform_scale_and_round_trips(leg, leg_path, tmp_path):
+def test_scaling_recovers_a_uniform_scale_and_round_trips(leg, leg_path, tmp_path, monkeypatch):
     truth, _ = apply_scale_factors(leg, {b: 1.1 for b in leg.bodies})
     static, q = _static(truth)
     pairs = default_marker_pairs(leg)
@@ -526,6 +526,25 @@ def test_scaling_recovers_a_uniform_scale_and_round_trips(leg, leg_path, tmp_pat
     # the prediction's lever of a hip load: knee to ankle centre in the tibia, scaled with it
     from kneeflow.predict.trial import shank_length_from_model
     assert shank_length_from_model(out) == pytest.approx(1.1 * 0.41, rel=1e-9)
+    # a source recorded relative to the folder the stage ran in (the workflow's root), as the
+    # workflow writes it, is found from any current folder (under the folders above the JSON)
+    import shutil
+
+    root = tmp_path / "root"
+    (root / "models").mkdir(parents=True)
+    shutil.copy(leg_path, root / "models" / "leg.osim")
+    trial = root / "results" / "s" / "ms" / "t"
+    trial.mkdir(parents=True)
+    saved["source_model"]["path"] = "models/leg.osim"
+    (trial / "scaled_model.json").write_text(json.dumps(saved))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    moved, _ = load_scaled_model(trial / "scaled_model.json")
+    assert np.allclose(marker_positions(moved), marker_positions(scaled), atol=1e-12)
+    saved["source_model"]["path"] = "models/absent.osim"
+    (trial / "scaled_model.json").write_text(json.dumps(saved))
+    with pytest.raises(InputError, match=r"source_model\.path.*models/absent\.osim \(not found\)"):
+        load_scaled_model(trial / "scaled_model.json")
 
 
 def test_marker_placement_offsets_are_bounded(leg):

@@ -599,6 +599,21 @@ def save_scaled_model(model: OsimModel, path, parameters: Mapping | None = None,
     return write_json(path, payload)
 
 
+def _recorded_file(json_path: Path, record: dict) -> Path:
+    """The file a ``scaled_model.json`` records (``record``: its ``path`` and ``sha256``). A
+    relative path is relative to the folder the stage ran in (the workflow's root), which need not
+    be the current one: it is looked up there, then under each folder above the JSON (the first
+    with a file of the recorded checksum, else the first that exists; as recorded when none)."""
+    recorded = Path(record.get("path", ""))
+    if recorded.is_absolute() or not str(recorded):
+        return recorded
+    candidates = [recorded] + [folder / recorded for folder in Path(json_path).resolve().parents]
+    existing = [c for c in candidates if c.is_file()]
+    checksum = record.get("sha256")
+    matching = [c for c in existing if checksum and _sha256(c) == checksum]
+    return (matching or existing or [recorded])[0]
+
+
 def load_scaled_model(path, source: str | os.PathLike | None = None, check_checksum: bool = True
                       ) -> tuple[OsimModel, dict]:
     """Rebuild the scaled model of a ``scaled_model.json``: ``parse_osim(source)`` + marker set +
@@ -616,7 +631,7 @@ def load_scaled_model(path, source: str | os.PathLike | None = None, check_check
     if int(params.get("format_version", 0)) > _FORMAT_VERSION:
         raise InputError(path, "format_version", f"<= {_FORMAT_VERSION}", repr(params.get("format_version")))
     src_info = params.get("source_model") or {}
-    src = Path(source) if source is not None else Path(src_info.get("path", ""))
+    src = Path(source) if source is not None else _recorded_file(path, src_info)
     if not src.is_file():
         raise InputError(path, "source_model.path", "the source .osim file", f"{src} (not found)")
     if check_checksum and src_info.get("sha256") and _sha256(src) != src_info["sha256"]:
@@ -624,7 +639,7 @@ def load_scaled_model(path, source: str | os.PathLike | None = None, check_check
     model = parse_osim(src, skip_unsupported=bool(src_info.get("skip_unsupported", False)))
     ms = params.get("marker_set")
     if ms:
-        ms_path = Path(ms["path"])
+        ms_path = _recorded_file(path, ms)
         if not ms_path.is_file():
             raise InputError(path, "marker_set.path", "the marker set file", f"{ms_path} (not found)")
         if check_checksum and ms.get("sha256") and _sha256(ms_path) != ms["sha256"]:
