@@ -106,6 +106,7 @@ properties:
         additionalProperties: {type: number, minimum: 0}
       frame_stride: {type: integer, minimum: 1, default: 1}
       max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.25}
+      workers: {type: integer, minimum: 1, description: "processes of kneeflow calibrate (its --workers overrides it); the workflow uses the rules' threads"}
       identifiable_within_sd: {type: number, exclusiveMinimum: 0, maximum: 10, default: 1.0, description: "a parameter is identifiable when its linearised 95 % half-width is at most this many literature sd"}
       measurement_noise:
         description: "the measured kinematics' noise sd per DOF (mm, deg): the identifiability's noise estimate is at least this"

@@ -85,12 +85,18 @@ def test_workers_flag_overrides_the_config_and_is_checked(lenhart, tmp_path, cap
 
     config = tmp_path / "config.yaml"
     config.write_text(yaml.safe_dump(CONFIG))                     # workers: 1
+    with pytest.raises(SystemExit) as stopped:                    # argparse: a usage error, before any work
+        main(["calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
+              "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
+              "--workers", "0", "--out", str(tmp_path / "out"), "--config", str(config)])
+    assert stopped.value.code == 2
+    assert "argument --workers: expected a number of processes, 1 to 256 (found '0')" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    config.write_text(yaml.safe_dump({"calibration": {**CONFIG["calibration"], "workers": 0}}))
     code = main(["calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
                  "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
-                 "--workers", "0", "--out", str(tmp_path / "out"), "--config", str(config)])
-    assert code == 2
-    assert "calibration.workers: expected an integer >= 1" in capsys.readouterr().err
-    assert not (tmp_path / "out" / "doe.csv").exists()
+                 "--out", str(tmp_path / "out"), "--config", str(config)])
+    assert code == 2 and "calibration.workers: expected >= 1" in capsys.readouterr().err   # the config's, by schema
 
 
 def test_knee_simulate_with_calibrated_parameters(lenhart, tmp_path):

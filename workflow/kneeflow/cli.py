@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -30,6 +31,9 @@ def _read_config(path: str | None) -> dict:
         raise InputError(config_path, "--config", "valid YAML", str(exc).splitlines()[0]) from None
     if not isinstance(loaded, dict):
         raise InputError(config_path, "--config", "a mapping at the top level", type(loaded).__name__)
+    from .config import check_command_config
+
+    check_command_config(loaded, config_path)
     return loaded
 
 
@@ -181,6 +185,39 @@ def _cmd_osim(args) -> dict:
     return parse_osim(args.model, skip_unsupported=args.skip_unsupported).summary()
 
 
+def _bounded(kind, low: float, high: float, what: str):
+    """An argparse type: a finite ``kind`` (float or int) within [low, high], else a usage error
+    naming the option and the range."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            value = None
+        if value is None or not math.isfinite(value) or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected {what}, {low:g} to {high:g} (found {text!r})")
+        return value
+    return parse
+
+
+#: commands whose --out is a file, not a folder
+FILE_OUTPUT_COMMANDS = ("phantom-ct",)
+
+
+def _check_out(args) -> None:
+    """--out: a folder (created if absent), or for phantom-ct a NIfTI file name; checked before any work."""
+    out = getattr(args, "out", None)
+    if not out:
+        return
+    out = Path(out)
+    if args.command in FILE_OUTPUT_COMMANDS:
+        if not out.name.endswith((".nii", ".nii.gz")):
+            raise InputError(out, "--out", "a NIfTI file name (.nii or .nii.gz)", out.name)
+        if out.is_dir():
+            raise InputError(out, "--out", "a NIfTI file name (.nii or .nii.gz)", "a folder")
+    elif out.exists() and not out.is_dir():
+        raise InputError(out, "--out", "an output folder (created when absent)", "an existing file")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kneeflow", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"kneeflow {__version__}")
@@ -230,7 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--geometry", help="folder of the model's contact meshes (derives the patellofemoral coupling)")
     ms.add_argument("--time-range", type=float, nargs=2, metavar=("START_S", "END_S"))
     ms.add_argument("--static", help="static trial (.trc/.c3d): scale the model from it first")
-    ms.add_argument("--mass-kg", type=float, help="subject mass for scaling (kg)")
+    ms.add_argument("--mass-kg", type=_bounded(float, 20.0, 250.0, "a body mass in kg"),
+                    help="subject mass for scaling (kg; with --static)")
     ms.add_argument("--skip-unsupported", action="store_true", help="skip model elements kneeflow cannot import")
     ms.add_argument("--out", required=True, help="output folder")
     ms.add_argument("--config", help="YAML config; its 'ms:' section is used")
@@ -266,12 +304,16 @@ def build_parser() -> argparse.ArgumentParser:
         cmd.add_argument("--out", required=True, help="output folder")
         cmd.add_argument("--config", help="YAML config; its 'knee:' section is used")
         if name == "passive-flexion":
-            cmd.add_argument("--max-flexion", type=float, required=True, metavar="DEG")
-            cmd.add_argument("--step", type=float, metavar="DEG", help="flexion step (default 2 deg)")
+            cmd.add_argument("--max-flexion", type=_bounded(float, 1.0, 160.0, "knee flexion in deg"), required=True,
+                             metavar="DEG")
+            cmd.add_argument("--step", type=_bounded(float, 0.01, 30.0, "a flexion step in deg"), metavar="DEG",
+                             help="flexion step (default 2 deg)")
         else:
             cmd.add_argument("--test", required=True, choices=["anterior_drawer", "varus_valgus", "internal_external"])
-            cmd.add_argument("--flexion", type=float, required=True, metavar="DEG")
-            cmd.add_argument("--loads", type=float, nargs="+", required=True,
+            cmd.add_argument("--flexion", type=_bounded(float, -20.0, 160.0, "knee flexion in deg"), required=True,
+                             metavar="DEG")
+            cmd.add_argument("--loads", type=_bounded(float, -5000.0, 5000.0, "a load in N or N m"), nargs="+",
+                             required=True,
                              help="load values: N for the drawer (+ anterior), N m for torques (+ varus, + internal)")
         cmd.set_defaults(func=_cmd_knee)
 
@@ -283,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (time_s, <muscle>_N), or 'none' "
                                                      "(muscles at calibration.activation)")
     cal.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
-    cal.add_argument("--workers", type=int, help="processes for the design and the refinement (default: the "
+    cal.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"), help="processes for the design and the refinement (default: the "
                                                  "config's calibration.workers, else 1; the numbers do not "
                                                  "depend on it)")
     cal.add_argument("--out", required=True, help="output folder (doe.csv, calibrated.yaml, sensitivity.csv, "
@@ -300,7 +342,8 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--loads", required=True, help="the musculoskeletal stage's trial folder (id.csv, "
                                                       "muscle_forces.csv, scaled_model.json), or 'none'")
     pred.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
-    pred.add_argument("--workers", type=int, default=1, help="processes for the gain tuning")
+    pred.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"), default=1,
+                      help="processes for the gain tuning (the numbers do not depend on it)")
     pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, forces.csv, pid.csv, "
                                                     "pressure/, qc.json, figures/)")
     pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")
@@ -329,6 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
+        _check_out(args)
         summary = args.func(args)
     except InputError as exc:
         print(f"kneeflow: error: {exc}", file=sys.stderr)

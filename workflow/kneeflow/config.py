@@ -43,16 +43,40 @@ def _describe(error) -> tuple[str, str, str]:
     return field, expected, repr(error.instance)
 
 
-def check_against_schema(instance: dict, schema_path, source, prefix: str = "") -> None:
-    """Raise :class:`InputError` for the first (best) schema violation of ``instance``."""
+def check_against_schema(instance: dict, schema_path, source, prefix: str = "", schema: dict | None = None) -> None:
+    """Raise :class:`InputError` for the first (best) schema violation of ``instance`` (against
+    the schema file ``schema_path``, or ``schema`` when given)."""
     import jsonschema
 
-    schema = _load_schema(schema_path)
+    schema = _load_schema(schema_path) if schema is None else schema
     validator = jsonschema.Draft202012Validator(schema)
     error = jsonschema.exceptions.best_match(validator.iter_errors(instance))
     if error is not None:
         field, expected, found = _describe(error)
         raise InputError(source, prefix + field, expected, found)
+
+
+#: the workflow's config schema, beside the package in the repository (an editable install)
+WORKFLOW_CONFIG_SCHEMA = Path(__file__).resolve().parents[2] / "config" / "schemas" / "config.schema.yaml"
+#: sections of a command's ``--config`` file that the workflow's schema does not describe: the
+#: ``kneeflow knee`` commands' (checked by the stage when they run)
+COMMAND_ONLY_SECTIONS = ("knee", "knee_assembly")
+
+
+def check_command_config(config: dict, source, schema_path=WORKFLOW_CONFIG_SCHEMA) -> None:
+    """A command's ``--config`` (e.g. a copy of the workflow's ``config.yaml``, or just the
+    section one command reads): every section the workflow's schema describes must satisfy it
+    (types, ranges, known keys), the top level's required fields are not asked for, and any other
+    section must be one of :data:`COMMAND_ONLY_SECTIONS`. One InputError naming ``source`` and
+    the field. Without the schema file (a non-editable install) nothing is checked here; the
+    stages still check what they read."""
+    schema_path = Path(schema_path)
+    if not schema_path.is_file():
+        return
+    schema = dict(_load_schema(schema_path))
+    schema.pop("required", None)
+    schema["properties"] = {**schema.get("properties", {}), **{k: {"type": "object"} for k in COMMAND_ONLY_SECTIONS}}
+    check_against_schema(config, schema_path, source, schema=schema)
 
 
 def validate_config(config: dict, schema_path, source="config") -> dict:

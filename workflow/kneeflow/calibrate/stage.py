@@ -28,7 +28,7 @@ import pandas as pd
 import yaml
 
 from ..errors import InputError
-from ..knee.equilibrium import EquilibriumSettings
+from ..knee.equilibrium import EquilibriumSettings, equilibrium_settings
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
 from ..knee.spec import KneeSpec, cached_knee, knee_spec_from_config
 from .calibrate import CalibrationSettings, calibrate, design_chunk
@@ -126,7 +126,7 @@ def calibration_problem(knee_path, trial_path, loads_path, section: dict, geomet
         raise InputError(None, "calibration.frame_stride", "an integer >= 1", stride)
     settings.frames = tuple(range(0, measured.n_frames, stride))
     parameters = parameter_space(section.get("parameters") or [], knee)
-    equilibrium = EquilibriumSettings(**section.get("equilibrium", {}))
+    equilibrium = equilibrium_settings(section.get("equilibrium"), "calibration.equilibrium")
     return CalibrationProblem(spec, knee, measured, loads, parameters, settings, equilibrium, read_warnings)
 
 
@@ -279,7 +279,8 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     loads = trial_loads_from_config(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     frames = np.arange(0, measured.n_frames, stride)
-    result = simulate_trial(knee, measured, loads, EquilibriumSettings(**section.get("equilibrium", {})), frames)
+    result = simulate_trial(knee, measured, loads, equilibrium_settings(section.get("equilibrium"), "calibration.equilibrium"),
+                            frames)
     dofs = tuple(d for d in section.get("dofs", tuple(DOFS)) if DOFS[d][0] in measured.tibiofemoral)
     error = kinematic_error(knee, result, measured, frames, dofs)
     kin = kinematics_table(knee, result)

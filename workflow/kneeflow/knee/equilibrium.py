@@ -145,6 +145,44 @@ class EquilibriumSettings:
     _retried: bool = False                  # internal: the toggled retry is running
 
 
+def equilibrium_settings(options: dict | None, field_name: str = "equilibrium", **defaults) -> EquilibriumSettings:
+    """:class:`EquilibriumSettings` from a config's ``equilibrium:`` mapping (over ``defaults``):
+    an unknown option or a value of the wrong type is one InputError naming ``field_name``."""
+    from dataclasses import fields
+
+    from ..errors import InputError
+
+    options = {**defaults, **(options or {})}
+    if not isinstance(options, dict):
+        raise InputError(None, field_name, "a mapping of equilibrium settings", repr(options))
+    known = {f.name: f for f in fields(EquilibriumSettings) if not f.name.startswith("_")}
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise InputError(None, f"{field_name}: {', '.join(unknown)}", f"settings of {', '.join(sorted(known))}",
+                         "unknown")
+    checked = {}
+    for name, value in options.items():
+        default = getattr(EquilibriumSettings, name)
+        kind = type(default) if default is not None else float
+        if value is None and "None" in str(known[name].type):
+            checked[name] = None
+            continue
+        expected = {bool: "true or false", str: "text", int: "a non-negative integer"}.get(kind, "a non-negative number")
+        if kind is bool or kind is str:
+            if not isinstance(value, kind):
+                raise InputError(None, f"{field_name}.{name}", expected, repr(value))
+            checked[name] = value
+            continue
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            number = float("nan")
+        if isinstance(value, bool) or not np.isfinite(number) or number < 0 or (kind is int and number != int(number)):
+            raise InputError(None, f"{field_name}.{name}", expected, repr(value))
+        checked[name] = int(number) if kind is int else number
+    return EquilibriumSettings(**checked)
+
+
 @dataclass
 class KneeState:
     """Everything at one solved (or evaluated) pose."""

@@ -23,7 +23,7 @@ import trimesh
 
 from ..errors import InputError
 from ..provenance import provenance, staged_directory, write_json
-from .equilibrium import EquilibriumError, EquilibriumSettings
+from .equilibrium import EquilibriumError, equilibrium_settings
 from .model import KneeModel, knee_from_osim
 from .simulate import SimulationResult, laxity_test, passive_flexion
 
@@ -128,6 +128,15 @@ def _knee_section(config_section: dict | None) -> dict:
     unknown = sorted(set(section) - allowed)
     if unknown:
         raise InputError(None, f"knee config: {', '.join(unknown)}", f"only {', '.join(sorted(allowed))}")
+    for key, low, high, meaning in (("activation", 0.0, 1.0, "a muscle activation, 0-1"),
+                                    ("step_deg", 1e-3, 30.0, "a flexion step in deg, above 0 and at most 30"),
+                                    ("grid_spacing_m", 1e-5, 5e-3, "a distance-grid spacing in metres, at most 0.005")):
+        value = section.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or not low <= value <= high):
+            raise InputError(None, f"knee.{key}", meaning, repr(value))
+    if "gravity" in section and not isinstance(section["gravity"], bool):
+        raise InputError(None, "knee.gravity", "true or false", repr(section["gravity"]))
     return section
 
 
@@ -150,7 +159,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
                           contact_settings={"grid_spacing_m": section.get("grid_spacing_m", 0.5e-3)},
                           fe_settings=section.get("fe"), derived_meshes=section.get("derived_meshes"))
     build_s = time.perf_counter() - t0
-    eq = EquilibriumSettings(**section.get("equilibrium", {}))
+    eq = equilibrium_settings(section.get("equilibrium"), "knee.equilibrium")
     activation = float(section.get("activation", 0.02))
     if not (0.0 <= activation <= 1.0):
         raise InputError(None, "knee.activation", "a muscle activation between 0 and 1", activation)

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..knee.equilibrium import EquilibriumError, EquilibriumSettings
+from ..knee.equilibrium import EquilibriumError, equilibrium_settings
 from ..knee.spec import cached_knee, knee_spec_from_config
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
 from .controllers import PIDGains
@@ -127,6 +127,7 @@ def checked_section(config_section: dict | None) -> dict:
                          f"a small medial-lateral hip load in N, |load| <= {HIP_LOAD_LIMIT_N:g} (positive medial)",
                          hip_load)
     section["hip_medial_lateral_load_n"] = float(hip_load)
+    equilibrium_settings(section.get("equilibrium"), "prediction.equilibrium", **EQUILIBRIUM_OPTIONS)   # checked now
     shank = section.get("shank_length_m")
     if shank is not None and not (isinstance(shank, (int, float)) and 0.2 <= shank <= 0.7):
         raise InputError(None, "prediction.shank_length_m", "the knee-to-ankle distance in m, 0.2-0.7", shank)
@@ -211,7 +212,7 @@ def run_controlled(vector, spec, values, targets, loads, section) -> LoadControl
         return with_hip_medial_lateral_load(trial_loads_at(time_s), knee, hip_load, section.get("shank_length_m"))
     rate0 = float(np.interp(t[0], targets.time_s, np.gradient(targets.flexion_rad, targets.time_s)))
     return simulate_load_controlled(knee, t, flexion, loads_at, rotation, settings,
-                                    EquilibriumSettings(**{**EQUILIBRIUM_OPTIONS, **section.get("equilibrium", {})}),
+                                    equilibrium_settings(section.get("equilibrium"), "prediction.equilibrium", **EQUILIBRIUM_OPTIONS),
                                     initial_flexion_rate_rad_s=rate0)
 
 

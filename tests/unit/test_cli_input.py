@@ -1,0 +1,89 @@
+"""Bad command-line input is one clear message before any work: --config files checked against
+the workflow's schema, out-of-range options, an --out that is a file, equilibrium settings."""
+import kneeflow  # noqa: F401  (first: kneeflow pins numpy's CPU dispatch before numpy loads)
+
+import pytest
+import yaml
+
+from kneeflow.cli import _read_config, main
+from kneeflow.errors import InputError
+from kneeflow.knee.equilibrium import EquilibriumSettings, equilibrium_settings
+from kneeflow.knee.stage import _knee_section
+
+
+def _config(tmp_path, content: dict):
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(content))
+    return str(path)
+
+
+@pytest.mark.parametrize("content, message", [
+    ({"ms": {"max_gap_s": "abc"}}, "ms.max_gap_s: expected type number (found 'abc')"),
+    ({"ms": 5}, "ms: expected type object"),
+    ({"ms": {"marker_cuttoff_hz": 6}}, "'marker_cuttoff_hz' was unexpected"),
+    ({"prediction": {"tuning_points": 0}}, "prediction.tuning_points: expected >= 1"),
+    ({"calibration": {"dofs": ["flexion"]}}, "calibration.dofs.0: expected one of"),
+    ({"segment": {"image_units": "inch"}}, "segment.image_units: expected one of ['mm', 'm']"),
+    ({"predicton": {"tuning_points": 4}}, "'predicton' was unexpected"),
+])
+def test_a_config_value_against_the_schema_names_the_file_and_field(tmp_path, content, message):
+    path = _config(tmp_path, content)
+    with pytest.raises(InputError) as error:
+        _read_config(path)
+    assert str(error.value).startswith(f"{path}: ") and message in str(error.value)
+
+
+def test_a_partial_config_and_the_knee_commands_sections_are_accepted(tmp_path):
+    content = {"prediction": {"tuning_points": 4}, "knee": {"step_deg": 5.0}, "calibration": {"workers": 2}}
+    assert _read_config(_config(tmp_path, content)) == content
+
+
+@pytest.mark.parametrize("section, message", [
+    ({"activation": "high"}, "knee.activation: expected a muscle activation"),
+    ({"activation": 5}, "knee.activation"),
+    ({"step_deg": 0}, "knee.step_deg"),
+    ({"grid_spacing_m": 0.5}, "knee.grid_spacing_m: expected a distance-grid spacing in metres"),
+    ({"gravity": "yes"}, "knee.gravity: expected true or false"),
+])
+def test_the_knee_commands_section_is_checked(section, message):
+    with pytest.raises(InputError, match=message.replace(".", r"\.")):
+        _knee_section(section)
+
+
+def test_equilibrium_settings_from_a_config():
+    assert equilibrium_settings(None) == EquilibriumSettings()
+    settings = equilibrium_settings({"max_iterations": 30, "slack_margin": None}, force_tol_n=0.5)
+    assert (settings.max_iterations, settings.slack_margin, settings.force_tol_n) == (30, None, 0.5)
+    for options, message in (({"max_iter": 5}, r"calibration\.equilibrium: max_iter: expected settings of"),
+                             ({"max_iterations": 2.5}, r"max_iterations: expected a non-negative integer"),
+                             ({"force_tol_n": -1.0}, r"force_tol_n: expected a non-negative number"),
+                             ({"geometric_stiffness": "yes"}, r"geometric_stiffness: expected true or false")):
+        with pytest.raises(InputError, match=message):
+            equilibrium_settings(options, "calibration.equilibrium")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["knee", "passive-flexion", "--model", "m.osim", "--max-flexion", "-30"], "--max-flexion: expected knee flexion"),
+    (["knee", "passive-flexion", "--model", "m.osim", "--max-flexion", "nan"], "--max-flexion"),
+    (["knee", "passive-flexion", "--model", "m.osim", "--max-flexion", "30", "--step", "0"], "--step"),
+    (["knee", "laxity", "--model", "m.osim", "--test", "anterior_drawer", "--flexion", "30", "--loads", "0", "inf"],
+     "--loads: expected a load in N or N m"),
+    (["ms", "--model", "m.osim", "--markers", "t.trc", "--mass-kg", "7500"], "--mass-kg: expected a body mass in kg"),
+    (["predict", "--knee", "k", "--params", "none", "--trial", "t", "--loads", "none", "--workers", "0"],
+     "--workers: expected a number of processes"),
+])
+def test_out_of_range_options_are_usage_errors(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as stopped:
+        main([*argv, "--out", str(tmp_path / "out")])
+    assert stopped.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
+    existing = tmp_path / "notes.txt"
+    existing.write_text("mine")
+    assert main(["ms", "--model", "absent.osim", "--markers", "absent.trc", "--out", str(existing)]) == 2
+    assert "--out: expected an output folder (created when absent) (found an existing file)" in capsys.readouterr().err
+    assert existing.read_text() == "mine"
+    assert main(["phantom-ct", "--mesh", "absent.stl:bone", "--out", str(tmp_path / "volume.txt")]) == 2
+    assert "--out: expected a NIfTI file name" in capsys.readouterr().err
