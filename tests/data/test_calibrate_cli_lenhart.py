@@ -58,6 +58,15 @@ def test_calibrate_writes_every_file(lenhart, tmp_path):
     linear = not row["slope_change"] > 0.5
     at_bound = "bound" in str(row["note"])
     assert bool(row["identifiable"]) == bool(row["half_width_95"] <= row["prior_sd"] and linear and not at_bound)
+    # knee simulate without --config: the calibration's own settings (calibrated.yaml's provenance),
+    # so the calibrated parameters on the calibration trial give the calibration's objective
+    again = tmp_path / "again"
+    assert main(["--quiet", "knee", "simulate", "--knee", str(lenhart / "lenhart2015.osim"),
+                 "--params", str(out / "calibrated.yaml"),
+                 "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", "none",
+                 "--out", str(again)]) == 0
+    simulated = json.loads((again / "qc.json").read_text())
+    assert simulated["error"]["objective"] == pytest.approx(calibrated["objective"], rel=1e-9)
     assert qc["identifiable"] + qc["not_identifiable"] == ["ACLam.reference_strain"]
     kin = pd.read_csv(out / "kinematics.csv")
     assert {"measured_tf_anterior_translation_m", "initial_tf_anterior_translation_m",

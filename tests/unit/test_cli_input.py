@@ -87,3 +87,31 @@ def test_an_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
     assert existing.read_text() == "mine"
     assert main(["phantom-ct", "--mesh", "absent.stl:bone", "--out", str(tmp_path / "volume.txt")]) == 2
     assert "--out: expected a NIfTI file name" in capsys.readouterr().err
+
+
+def test_calibrated_parameters_are_read_within_their_bounds(tmp_path):
+    from kneeflow.calibrate.stage import read_calibrated
+
+    path = tmp_path / "calibrated.yaml"
+    entry = {"value": -0.02, "lower": -0.08, "upper": 0.04}
+    path.write_text(yaml.safe_dump({"parameters": {"PCLal.reference_strain": entry}}))
+    assert read_calibrated(path) == {"PCLal.reference_strain": -0.02}
+    path.write_text(yaml.safe_dump({"parameters": {"PCLal.reference_strain": {**entry, "value": 5.0}}}))
+    with pytest.raises(InputError, match=r"PCLal\.reference_strain\.value: expected a number within its bounds "
+                                         r"\[-0\.08, 0\.04\] \(found 5\.0\)"):
+        read_calibrated(path)
+    path.write_text(yaml.safe_dump({"parameters": {"PCLal.reference_strain": {**entry, "value": "abc"}}}))
+    with pytest.raises(InputError, match=r"value: expected a number \(found 'abc'\)"):
+        read_calibrated(path)
+    path.write_text("parameters: [\n  value: 1\n")
+    with pytest.raises(InputError, match=r"--params: expected valid YAML \(found .*line"):
+        read_calibrated(path)
+
+
+def test_measured_kinematics_need_rows(tmp_path):
+    from kneeflow.calibrate.measured import read_kinematics_csv
+
+    path = tmp_path / "trial.csv"
+    path.write_text("time_s,tf_flexion_deg,tf_anterior_translation_mm\n")
+    with pytest.raises(InputError, match=r"trial\.csv: measured kinematics: expected at least two rows"):
+        read_kinematics_csv(path)

@@ -104,7 +104,7 @@ def _cmd_knee(args) -> dict:
     if args.knee_command == "simulate":
         from .calibrate.stage import run_trial_simulation
 
-        section = dict(_read_config(args.config).get("calibration", {}))
+        section = dict(_read_config(args.config).get("calibration", {})) if args.config else None
         qc = run_trial_simulation(args.knee, args.params, args.trial, args.loads, args.out, section,
                                   geometry_dir=args.geometry)
         return {k: qc[k] for k in ("simulation", "frames", "error", "parameters")}
@@ -293,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--loads", required=True, help="muscle_forces.csv of the trial, or 'none'")
     simulate.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
     simulate.add_argument("--out", required=True, help="output folder")
-    simulate.add_argument("--config", help="YAML config; its 'calibration:' section (contact, posture, ...) is used")
+    simulate.add_argument("--config", help="YAML config; its 'calibration:' section (contact, posture, ...) is used "
+                                           "(default: the settings recorded in --params' calibrated.yaml)")
     simulate.set_defaults(func=_cmd_knee)
     for name, help_text in (("passive-flexion", "flex the knee from 0 deg, muscles at a low activation, gravity on"),
                             ("laxity", "anterior drawer, varus-valgus or internal-external load sweep at one flexion")):

@@ -90,6 +90,9 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
         frame = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(path, "measured kinematics", "a CSV table with a header row", str(exc)) from None
+    if len(frame) < 2:
+        raise InputError(path, "measured kinematics", "at least two rows of measured kinematics",
+                         f"{len(frame)} row(s)")
     joints: dict[str, dict[str, np.ndarray]] = {"tf": {}, "pf": {}}
     for column in frame.columns:
         prefix, _, rest = str(column).partition("_")

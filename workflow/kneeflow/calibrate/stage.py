@@ -18,6 +18,7 @@ Written to a staging folder and moved into place only when the whole calibration
 
 from __future__ import annotations
 
+import logging
 import time
 import warnings
 from dataclasses import dataclass
@@ -36,6 +37,8 @@ from .design import DesignFailed, Evaluation, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
 from .trial import DOFS, TrialLoads, read_muscle_forces
+
+log = logging.getLogger("kneeflow.calibrate")
 
 SECTION_KEYS = {"parameters", "design_points", "refinement_calls", "polish_iterations", "polish_starts", "batch",
                 "seed", "workers", "dofs", "weights", "frame_stride", "max_failed_fraction", "identifiable_within_sd",
@@ -237,16 +240,39 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
 
 
 def read_calibrated(path) -> dict[str, float]:
-    """{parameter name: value} from a ``calibrated.yaml``."""
+    """{parameter name: value} from a ``calibrated.yaml``; a value outside the bounds it records
+    (``lower``, ``upper``) is an InputError."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "--params", "an existing calibrated.yaml", "no such file")
     try:
         data = yaml.safe_load(path.read_text()) or {}
-        return {name: float(entry["value"]) for name, entry in data["parameters"].items()}
-    except (yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError):
+    except yaml.YAMLError as exc:
+        raise InputError(path, "--params", "valid YAML", " ".join(str(exc).split())) from None
+    entries = data.get("parameters") if isinstance(data, dict) else None
+    if not isinstance(entries, dict):
         raise InputError(path, "parameters", "the calibration's calibrated.yaml (parameters: {name: {value: ...}})",
-                         "unreadable") from None
+                         "missing")
+    values = {}
+    for name, entry in entries.items():
+        try:
+            value = float(entry["value"])
+            low, high = float(entry.get("lower", -np.inf)), float(entry.get("upper", np.inf))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise InputError(path, f"parameters.{name}.value", "a number",
+                             repr(entry.get("value") if isinstance(entry, dict) else entry)) from None
+        if not (np.isfinite(value) and low - 1e-12 <= value <= high + 1e-12):
+            raise InputError(path, f"parameters.{name}.value", f"a number within its bounds [{low:g}, {high:g}]",
+                             repr(entry["value"]))
+        values[name] = value
+    return values
+
+
+def calibrated_config(path) -> dict | None:
+    """The calibration settings a ``calibrated.yaml`` was made with (its provenance), or None."""
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    config = (data.get("provenance") or {}).get("config") if isinstance(data, dict) else None
+    return dict(config) if isinstance(config, dict) else None
 
 
 def read_calibrated_flexion_range(path) -> tuple[float, float] | None:
@@ -261,17 +287,23 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
                          geometry_dir=None) -> dict:
     """Any trial with given parameters (``kneeflow knee simulate``): the knee stage's files
     (kinematics.csv with the measured columns alongside, forces.csv, pressure maps, qc.json with
-    the RMS per DOF)."""
+    the RMS per DOF). Without ``config_section`` (None), the settings the parameters were
+    calibrated with (``calibrated.yaml``'s provenance: contact, loads, posture, gravity, ...)."""
+    from ..knee.equilibrium import EquilibriumError
     from ..knee.stage import forces_table, kinematics_table, write_pressure_maps
     from .parameters import apply_parameters
     from .trial import DOFS, kinematic_error, simulate_trial
 
-    section = dict(config_section or {})
     knee_path = Path(knee_path)
     if not knee_path.is_file():
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
+    given = params_path and str(params_path).lower() != "none"
+    values = read_calibrated(params_path) if given else {}
+    if config_section is None and given and calibrated_config(params_path) is not None:
+        config_section = calibrated_config(params_path)
+        log.info("settings of the calibration recorded in %s (no --config given)", params_path)
+    section = dict(config_section or {})
     knee = knee_spec_from_config(knee_path, section, geometry_dir).build()
-    values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
     knee = apply_parameters(knee, values)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -279,8 +311,12 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
     loads = trial_loads_from_config(loads_path, section)
     stride = int(section.get("frame_stride", 1))
     frames = np.arange(0, measured.n_frames, stride)
-    result = simulate_trial(knee, measured, loads, equilibrium_settings(section.get("equilibrium"), "calibration.equilibrium"),
-                            frames)
+    try:
+        result = simulate_trial(knee, measured, loads,
+                                equilibrium_settings(section.get("equilibrium"), "calibration.equilibrium"), frames)
+    except EquilibriumError as exc:
+        raise InputError(trial_path, "equilibrium", "converged secondary coordinates at every frame of the trial "
+                         "(check the loads, posture and contact settings: --config)", str(exc)) from None
     dofs = tuple(d for d in section.get("dofs", tuple(DOFS)) if DOFS[d][0] in measured.tibiofemoral)
     error = kinematic_error(knee, result, measured, frames, dofs)
     kin = kinematics_table(knee, result)
