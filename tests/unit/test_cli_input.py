@@ -115,3 +115,32 @@ def test_measured_kinematics_need_rows(tmp_path):
     path.write_text("time_s,tf_flexion_deg,tf_anterior_translation_mm\n")
     with pytest.raises(InputError, match=r"trial\.csv: measured kinematics: expected at least two rows"):
         read_kinematics_csv(path)
+
+
+def test_staged_outputs_replace_an_earlier_runs_own_files_only(tmp_path):
+    """A rerun into the same folder: the stage's files are replaced, an earlier run's contact-field
+    files this run does not write are removed (a finite-element run's stress beside a later
+    elastic-foundation run's results would look like its own), the user's files stay; a failed
+    run changes nothing."""
+    from kneeflow.knee.stage import CONTACT_FIELD_OUTPUTS
+    from kneeflow.provenance import staged_directory
+
+    out = tmp_path / "out"
+    (out / "stress").mkdir(parents=True)
+    (out / "pressure").mkdir()
+    for name in ("qc.json", "stress.csv", "stress/frame_3.vtu", "pressure/frame_3_knee.ply", "pressure/frame_9_knee.ply",
+                 "notes.txt", "stress/mine.txt"):
+        (out / name).write_text("old")
+    with pytest.raises(RuntimeError):
+        with staged_directory(out, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+            (tmp / "qc.json").write_text("partial")
+            raise RuntimeError("failed")
+    assert (out / "qc.json").read_text() == "old" and (out / "stress.csv").exists()
+    with staged_directory(out, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+        (tmp / "qc.json").write_text("new")
+        (tmp / "pressure" / "frame_9_knee.ply").write_text("new")
+    assert (out / "qc.json").read_text() == "new" and (out / "pressure" / "frame_9_knee.ply").read_text() == "new"
+    assert not (out / "stress.csv").exists() and not (out / "stress" / "frame_3.vtu").exists()
+    assert not (out / "pressure" / "frame_3_knee.ply").exists()
+    assert (out / "notes.txt").read_text() == "old" and (out / "stress" / "mine.txt").read_text() == "old"
+    assert not [p for p in out.iterdir() if p.name.startswith(".staging")]

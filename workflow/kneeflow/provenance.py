@@ -101,13 +101,18 @@ def write_json(path: str | os.PathLike, payload: Mapping[str, Any]) -> Path:
 
 
 @contextlib.contextmanager
-def staged_directory(final_dir: str | os.PathLike, subdirs: tuple[str, ...] = ()) -> Iterator[Path]:
+def staged_directory(final_dir: str | os.PathLike, subdirs: tuple[str, ...] = (),
+                     owned: tuple[str, ...] = ()) -> Iterator[Path]:
     """Yield a temporary directory whose contents are moved into ``final_dir`` on success.
 
-    Only the named ``subdirs`` (or, if empty, every top-level entry written) are
-    moved; each replaces its previous version whole. On any exception the
-    temporary directory is removed and ``final_dir`` is left as it was, so no
-    partial output ever looks complete and nothing the user had is touched.
+    Every file written is moved into place (``subdirs`` are created in the temporary directory
+    beforehand), replacing its previous version. ``owned``: glob patterns (relative to
+    ``final_dir``) of the stage's own outputs that a run may or may not write (e.g.
+    ``stress/*.vtu`` of finite-element contact, ``pressure/*.ply`` of the chosen frames): those
+    an earlier run left and this one did not write are removed on success, so an earlier run's
+    files never sit beside this one's as if they belonged to it. Nothing else in ``final_dir``
+    is touched. On any exception the temporary directory is removed and ``final_dir`` is left as
+    it was, so no partial output ever looks complete and nothing the user had is touched.
     """
     final_dir = Path(final_dir)
     final_dir.mkdir(parents=True, exist_ok=True)
@@ -116,6 +121,11 @@ def staged_directory(final_dir: str | os.PathLike, subdirs: tuple[str, ...] = ()
         for sub in subdirs:
             (tmp / sub).mkdir(parents=True, exist_ok=True)
         yield tmp
+        written = {p.relative_to(tmp) for p in tmp.rglob("*") if p.is_file()}
+        for pattern in owned:
+            for stale in final_dir.glob(pattern):
+                if stale.is_file() and stale.relative_to(final_dir) not in written:
+                    stale.unlink()
         for entry in sorted(tmp.iterdir()):
             target = final_dir / entry.name
             if entry.is_dir():

@@ -121,6 +121,11 @@ def write_stress(knee: KneeModel, result: SimulationResult, frames, folder: Path
     return pd.DataFrame(rows)
 
 
+#: the contact-field outputs of a knee simulation whose files depend on its settings (frames,
+#: contact model): an earlier run's that a new run does not write are removed (staged_directory)
+CONTACT_FIELD_OUTPUTS = ("pressure/*.ply", "stress.csv", "stress/*.vtu")
+
+
 def _knee_section(config_section: dict | None) -> dict:
     section = dict(config_section or {})
     allowed = {"contact", "activation", "gravity", "step_deg", "equilibrium", "pressure_frames", "posture",
@@ -202,7 +207,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
         "pressure_frames": [int(f) for f in frames],
         "provenance": provenance(section, {"model": model_path}),
     }
-    with staged_directory(out_dir, subdirs=("pressure",)) as tmp:
+    with staged_directory(out_dir, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
         kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
         qc["pressure_maps"] = write_pressure_maps(knee, result, frames, tmp / "pressure")

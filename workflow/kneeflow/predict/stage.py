@@ -286,7 +286,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
                    geometry_dir=None, workers: int = 1) -> dict:
     """Tune the gains, run the best, write the files into ``out_dir``; return the QC summary."""
     from ..calibrate.stage import read_calibrated, read_calibrated_flexion_range
-    from ..knee.stage import write_pressure_maps, write_stress
+    from ..knee.stage import CONTACT_FIELD_OUTPUTS, write_pressure_maps, write_stress
 
     section = checked_section(config_section)
     t0 = time.perf_counter()
@@ -364,7 +364,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
                                   **({"loads_id": Path(loads_path) / "id.csv",
                                       "loads_muscles": Path(loads_path) / "muscle_forces.csv"} if loads.source else {})}),
     }
-    with staged_directory(out_dir, subdirs=("pressure",)) as tmp:
+    with staged_directory(out_dir, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
         table.to_csv(tmp / "gains.csv", index=False, float_format="%.6g")
         kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
