@@ -130,6 +130,18 @@ def test_cad_in_millimetres_when_config_says_metres(tmp_path, small_ct):
     _assert_nothing_written(tmp_path / "out")
 
 
+def test_corrupt_cad_is_not_taken_for_a_unit_error(tmp_path, small_ct):
+    """A binary STL of garbage (coordinates up to ~1e38) is a corrupt file, not millimetres."""
+    mesh = trimesh.creation.box(extents=(0.06, 0.05, 0.07))
+    mesh.vertices[0] = [3.4e38, 0.0, 0.0]
+    path = tmp_path / "garbage.stl"
+    mesh.export(path)
+    with pytest.raises(InputError, match=r"garbage\.stl: CAD mesh 'femoral_component': expected a valid triangle mesh "
+                                         r".*a corrupt file or not a mesh"):
+        run_segment(small_ct, tmp_path / "out", cad_paths={"femoral_component": path})
+    _assert_nothing_written(tmp_path / "out")
+
+
 def test_cli_prints_one_line_and_exits_2(tmp_path):
     kneeflow = Path(sys.executable).parent / "kneeflow"
     result = subprocess.run([str(kneeflow), "segment", str(tmp_path / "missing.nii.gz"), "--out",

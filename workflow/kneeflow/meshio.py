@@ -24,13 +24,19 @@ MIN_KNEE_STRUCTURE_EXTENT_M = 0.003
 _UNIT_SCALE_TO_M = {"m": 1.0, "mm": 1e-3}
 
 
+#: a vertex coordinate beyond this (in the file's own units: 10 km in metres, 10 m in millimetres
+#: is still far beyond) is no unit mix-up but garbage: a corrupt or non-mesh file
+CORRUPT_COORDINATE = 1e4
+
+
 def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh") -> trimesh.Trimesh:
     """Read a triangle mesh (STL/PLY/OBJ), convert ``units`` ("m" or "mm") to metres, check size."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, field, "an existing mesh file (STL, PLY or OBJ)", "no such file")
     try:
-        mesh = trimesh.load(str(path), force="mesh", process=True)
+        with np.errstate(invalid="ignore", over="ignore"):   # a corrupt file's values are checked below
+            mesh = trimesh.load(str(path), force="mesh", process=True)
     except Exception as exc:
         raise InputError(path, field, "a readable triangle mesh",
                          f"unreadable file: {type(exc).__name__}: {exc}") from None
@@ -38,6 +44,10 @@ def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh") ->
         raise InputError(path, field, "a triangle mesh with at least one face", "no faces")
     if units not in _UNIT_SCALE_TO_M:
         raise InputError(None, "units", "'m' or 'mm'", repr(units))
+    if not np.all(np.isfinite(mesh.vertices)) or float(np.max(np.abs(mesh.vertices))) > CORRUPT_COORDINATE:
+        raise InputError(path, field, "a valid triangle mesh (STL, PLY or OBJ)",
+                         f"coordinates up to {float(np.nanmax(np.abs(mesh.vertices))):.3g} (or not finite): "
+                         "a corrupt file or not a mesh")
     mesh.apply_scale(_UNIT_SCALE_TO_M[units])
     extent = float(np.max(mesh.extents))
     if extent > MAX_KNEE_STRUCTURE_EXTENT_M or extent < MIN_KNEE_STRUCTURE_EXTENT_M:
