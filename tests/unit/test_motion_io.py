@@ -134,6 +134,19 @@ def test_trc_rounded_time_column_is_regularised(tmp_path):
     np.testing.assert_allclose(traj.time_s, np.arange(30) / 100.0, atol=1e-9)
 
 
+def test_trc_coordinates_in_the_wrong_unit_are_named(tmp_path):
+    """Units m over millimetre data (coordinates of hundreds of metres), and Units mm over metre
+    data (four markers within a millimetre): the Units field and the likely unit are named."""
+    pos = _positions(m=4)                                          # metres, spread ~1 m
+    path = _write_trc(tmp_path / "m.trc", ["A", "B", "C", "D"], pos * 1000, units="m")
+    with pytest.raises(InputError, match=r"m\.trc: Units: expected the unit .* up to \d+ m: are they in millimetres"):
+        mio.read_trc(path)
+    path = _write_trc(tmp_path / "mm.trc", ["A", "B", "C", "D"], pos, units="mm")
+    with pytest.raises(InputError, match=r"mm\.trc: Units: expected the unit .* are they in metres"):
+        mio.read_trc(path)
+    assert mio.read_trc(_write_trc(tmp_path / "ok.trc", ["A", "B", "C", "D"], pos * 1000, units="mm")).positions_m.shape
+
+
 def test_trc_bad_inputs_name_file_and_field(tmp_path):
     pos = _positions()
     path = _write_trc(tmp_path / "t.trc", ["A", "B", "C"], pos, units="inches")

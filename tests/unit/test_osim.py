@@ -653,3 +653,15 @@ def test_cli_summary_and_skip_flag(tmp_path, capsys):
     import json
     summary = json.loads(capsys.readouterr().out)
     assert summary["bodies"] == 3 and len(summary["skipped"]) == 2
+
+
+@pytest.mark.parametrize("mass, message", [
+    ("-3", r"/bodyset/thigh/mass: expected a body mass in kg, finite and >= 0 \(found -3\.0\)"),
+    ("8000", r"body masses: expected masses in kg \(a whole model at most 1000 kg\) \(found 8004 kg in all, "
+             r"8000 kg of it in thigh: grams\?\)"),
+])
+def test_body_masses_in_kg(tmp_path, mass, message):
+    text = MINI.replace("__EXTRA_FORCES__", "").replace("<mass>8</mass>", f"<mass>{mass}</mass>", 1)
+    assert text != MINI.replace("__EXTRA_FORCES__", "")
+    with pytest.raises(InputError, match=message):
+        parse_osim(_write(tmp_path, text))

@@ -155,6 +155,33 @@ def _missing_to_nan(positions: np.ndarray) -> np.ndarray:
     return missing
 
 
+#: marker coordinates (m) beyond this are no capture volume (an overground walkway is ~10-20 m)
+MAX_MARKER_COORDINATE_M = 100.0
+#: a body's markers spread over more than this (m) in every frame (head to toe ~1.7 m; one
+#: limb segment's cluster ~0.1 m)
+MIN_MARKER_SPREAD_M = 0.02
+
+
+def _check_marker_units(path, field: str, units: str, positions_m: np.ndarray) -> None:
+    """Marker positions (frames, markers, 3; m after the file's ``units``) that no human trial
+    in those units gives: an InputError naming the unit field and the likely unit."""
+    finite = positions_m[np.isfinite(positions_m).all(axis=2)]
+    if len(finite) == 0:
+        return
+    largest = float(np.max(np.abs(finite)))
+    if largest > MAX_MARKER_COORDINATE_M:
+        raise InputError(path, field, f"the unit of the coordinates (a lab's capture volume, |coordinate| <= "
+                         f"{MAX_MARKER_COORDINATE_M:g} m)", f"{units!r}, giving coordinates up to {largest:.4g} m: "
+                         "are they in millimetres?")
+    centred = positions_m - np.nanmean(positions_m, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        spread = np.nanmax(np.linalg.norm(centred, axis=2), axis=1)
+    if positions_m.shape[1] >= 4 and np.isfinite(spread).any() and float(np.nanmax(spread)) < MIN_MARKER_SPREAD_M:
+        raise InputError(path, field, f"the unit of the coordinates (the markers spread over more than "
+                         f"{MIN_MARKER_SPREAD_M * 1e3:g} mm)", f"{units!r}, giving a spread of at most "
+                         f"{float(np.nanmax(spread)) * 1e3:.3g} mm: are they in metres?")
+
+
 def _flag_all_missing(path, names: list[str], positions: np.ndarray) -> list[str]:
     if positions.shape[0] == 0:
         return []
@@ -347,6 +374,7 @@ def read_trc(path: str | os.PathLike, uniform_time: bool = True) -> MarkerTrajec
     positions = np.asarray(rows, dtype=float).reshape(len(rows), m, 3)
     _missing_to_nan(positions)
     positions *= scale
+    _check_marker_units(path, "Units", units.strip(), positions)
     dead = _flag_all_missing(path, names, positions)
     return MarkerTrajectories(time_s=time_s, names=names, positions_m=positions, rate_hz=rate_hz,
                               source=str(path), units_in_file=units.strip(), all_zero_markers=dead,
@@ -433,6 +461,7 @@ def read_c3d(path: str | os.PathLike) -> MarkerTrajectories:
         pass
     _missing_to_nan(xyz)
     xyz *= scale
+    _check_marker_units(path, "POINT:UNITS", units.strip(), xyz)
     first = int(c3d["header"]["points"].get("first_frame", 0))
     time_s = (first + np.arange(n)) / rate_hz
     dead = _flag_all_missing(path, names, xyz)

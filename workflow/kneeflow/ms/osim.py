@@ -92,6 +92,9 @@ def offset_matrix(translation, orientation) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------
 
 
+#: a model's bodies weigh more than this in all (kg) only when written in grams, or by mistake
+MAX_MODEL_MASS_KG = 1000.0
+
 @dataclass
 class Geometry:
     """Geometry attached to a frame (``Mesh`` with a file, or an analytic shape)."""
@@ -794,6 +797,14 @@ class _Reader:
                 name=name, path=path, mass=self.number(elem, "mass", path, default=0.0),
                 mass_center=self.numbers(elem, "mass_center", path, 3, default=[0.0, 0.0, 0.0]),
                 inertia=np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]]))
+        for name, body in bodies.items():
+            if not (np.isfinite(body.mass) and body.mass >= 0):
+                raise self.error(f"{body.path}/mass", "a body mass in kg, finite and >= 0", body.mass)
+        total_kg = sum(body.mass for body in bodies.values())
+        if total_kg > MAX_MODEL_MASS_KG:
+            heaviest = max(bodies.values(), key=lambda b: b.mass)
+            raise self.error("body masses", f"masses in kg (a whole model at most {MAX_MODEL_MASS_KG:g} kg)",
+                             f"{total_kg:.6g} kg in all, {heaviest.mass:.6g} kg of it in {heaviest.name}: grams?")
         ground = Body(name=ground_name, path=ground_path, mass=0.0, mass_center=np.zeros(3),
                       inertia=np.zeros((3, 3)))
 
