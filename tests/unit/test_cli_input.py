@@ -144,3 +144,18 @@ def test_staged_outputs_replace_an_earlier_runs_own_files_only(tmp_path):
     assert not (out / "pressure" / "frame_3_knee.ply").exists()
     assert (out / "notes.txt").read_text() == "old" and (out / "stress" / "mine.txt").read_text() == "old"
     assert not [p for p in out.iterdir() if p.name.startswith(".staging")]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["ms", "--model", "m.osim", "--markers", "t.trc", "--mass-kg", "70"], "--mass-kg: expected --static as well"),
+    (["ms", "--model", "m.osim", "--markers", "t.trc", "--time-range", "1.5", "0.5"],
+     "--time-range: expected START_S < END_S (found 1.5 0.5)"),
+    (["knee", "passive-flexion", "--model", "m.osim", "--max-flexion", "30", "--geometry", "no_such_folder"],
+     "no_such_folder: --geometry: expected an existing folder"),
+    (["segment", "ct.nii.gz", "--reference", "no_such_folder"], "no_such_folder: --reference: expected an existing folder"),
+    (["segment", "ct.nii.gz", "--cad", "femur_component=f.stl"], "CAD name femur_component: expected one of"),
+])
+def test_options_that_would_be_ignored_or_misread_are_errors(tmp_path, capsys, argv, message):
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

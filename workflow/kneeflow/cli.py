@@ -84,6 +84,11 @@ def _cmd_ms(args) -> dict:
     from .ms.stage import run_ms
 
     section = dict(_read_config(args.config).get("ms", {}))
+    if args.mass_kg is not None and not args.static:
+        raise InputError(None, "--mass-kg", "--static as well (the mass scales the model from the static trial)",
+                         "no --static")
+    if args.time_range and not args.time_range[0] < args.time_range[1]:
+        raise InputError(None, "--time-range", "START_S < END_S", f"{args.time_range[0]:g} {args.time_range[1]:g}")
     if args.skip_unsupported:
         section["skip_unsupported"] = True
     if args.time_range:
@@ -201,6 +206,15 @@ def _bounded(kind, low: float, high: float, what: str):
 
 #: commands whose --out is a file, not a folder
 FILE_OUTPUT_COMMANDS = ("phantom-ct",)
+
+
+def _check_folders(args) -> None:
+    """--geometry and --reference, when given, are existing folders (a misspelt one would otherwise
+    fall back silently to the meshes next to the model, or to no reference QC)."""
+    for option in ("geometry", "reference"):
+        folder = getattr(args, option, None)
+        if folder and not Path(folder).is_dir():
+            raise InputError(folder, f"--{option}", "an existing folder", "no such folder")
 
 
 def _check_out(args) -> None:
@@ -374,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     try:
         _check_out(args)
+        _check_folders(args)
         summary = args.func(args)
     except InputError as exc:
         print(f"kneeflow: error: {exc}", file=sys.stderr)

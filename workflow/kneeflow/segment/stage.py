@@ -29,6 +29,8 @@ log = logging.getLogger("kneeflow.segment")
 #: Implant components by how they are placed: metal ones are registered to the CT,
 #: the polyethylene insert follows the tray (its CAD is given in the tray's CAD frame).
 REGISTERED_COMPONENTS = ("femoral_component", "tibial_tray", "patellar_component")
+#: the implant CAD a segmentation takes (the insert is placed from the tray, not registered)
+CAD_NAMES = ("femoral_component", "tibial_tray", "tibial_insert", "patellar_component")
 ASSEMBLED_COMPONENTS = {"tibial_insert": "tibial_tray"}
 
 #: Decimation targets; 0 = keep every marching-cubes face (the segmented metal is only the
@@ -226,6 +228,12 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
     if side not in ("right", "left"):
         raise InputError(None, "side", "'right' or 'left'", repr(side))
     cad_paths = {k: v for k, v in (cad_paths or {}).items() if v}
+    unknown = sorted(set(cad_paths) - set(CAD_NAMES))
+    if unknown:
+        raise InputError(None, f"CAD name {', '.join(unknown)}", f"one of {', '.join(CAD_NAMES)}", "unknown")
+    if reference_dir is not None and not Path(reference_dir).is_dir():
+        raise InputError(reference_dir, "reference meshes", "a folder of <structure>.stl reference meshes",
+                         "no such folder")
     volume = load_volume(image_path, expected_units=settings.image_units, field="image")
     label_map = None
     if labels_path:
