@@ -159,3 +159,17 @@ def test_options_that_would_be_ignored_or_misread_are_errors(tmp_path, capsys, a
     assert main([*argv, "--out", str(tmp_path / "out")]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_measured_translations_in_metres_under_mm_columns_are_named(tmp_path):
+    from kneeflow.calibrate.measured import read_kinematics_csv
+
+    path = tmp_path / "trial.csv"
+    path.write_text("time_s,tf_flexion_deg,tf_anterior_translation_mm,tf_superior_translation_mm\n"
+                    "0,0,0.0187,-0.0267\n1,10,0.0175,-0.0261\n")
+    with pytest.raises(InputError, match=r"columns tf_anterior_translation_mm, tf_superior_translation_mm: "
+                                         r"expected translations in millimetres.*are they in metres"):
+        read_kinematics_csv(path)
+    path.write_text("time_s,tf_flexion_deg,tf_anterior_translation_mm,tf_superior_translation_mm\n"
+                    "0,0,18.7,-26.7\n1,10,17.5,-26.1\n")
+    assert read_kinematics_csv(path).tibiofemoral["anterior_translation_m"][0] == pytest.approx(0.0187)

@@ -69,6 +69,11 @@ class MeasuredKinematics:
         return pd.DataFrame(data)
 
 
+#: the largest |translation| (mm) of a measured trial's _mm columns is above this: a knee's
+#: Grood & Suntay translations over a trial never all stay within 0.1 mm (the demo's reach 27 mm)
+MIN_LARGEST_TRANSLATION_MM = 0.1
+
+
 def _check_range(path, column: str, values: np.ndarray) -> None:
     if not np.all(np.isfinite(values)):
         bad = np.flatnonzero(~np.isfinite(values))
@@ -107,6 +112,13 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
                              + ", ".join(GS_COLUMNS) + " (or _deg / _mm)", "unknown name")
         _check_range(path, f"{prefix}_{rest}", values)
         joints[prefix][rest] = values
+    in_mm = [c for c in frame.columns if str(c).endswith("_translation_mm")]
+    if in_mm:
+        largest_mm = max(float(np.max(np.abs(pd.to_numeric(frame[c], errors="coerce")))) for c in in_mm)
+        if largest_mm < MIN_LARGEST_TRANSLATION_MM:
+            raise InputError(path, f"columns {', '.join(in_mm)}", "translations in millimetres (a knee's over a "
+                             f"trial reach more than {MIN_LARGEST_TRANSLATION_MM:g} mm)",
+                             f"all within {largest_mm:.3g}: are they in metres (use _m columns)?")
     if "flexion_rad" not in joints["tf"]:
         raise InputError(path, "column tf_flexion_rad", "the measured knee flexion (tf_flexion_rad or tf_flexion_deg)",
                          f"columns: {', '.join(map(str, frame.columns))}")
