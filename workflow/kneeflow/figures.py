@@ -64,3 +64,21 @@ def read_result_table(path: str | os.PathLike, field: str) -> pd.DataFrame:
         return pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as error:
         raise InputError(path, field, "a CSV file", f"unreadable ({error})") from None
+
+
+def write_table_figures(folder: str | os.PathLike, out_dir: str | os.PathLike | None, figures: dict,
+                        field: str, label: str = "") -> list[Path]:
+    """Draw each of ``figures`` (file name -> (``draw(table, path, title=...)``, the CSV of
+    ``folder`` it reads, a title template with ``{label}``)) into ``out_dir`` (default
+    ``<folder>/figures``); with an empty ``label`` the functions' own titles. A missing or
+    unreadable table, or one without the columns a figure needs, is one InputError naming it."""
+    folder = Path(folder)
+    out_dir = Path(out_dir) if out_dir is not None else folder / "figures"
+    written = []
+    for name, (draw, table, title) in figures.items():
+        frame = read_result_table(folder / table, field)
+        try:
+            written.append(draw(frame, out_dir / name, title=title.format(label=label) if label else ""))
+        except InputError as error:
+            raise InputError(folder / table, error.field, error.expected, error.found) from None
+    return written

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..figures import GS_DISPLAY, pyplot, read_result_table, save_png
+from ..figures import GS_DISPLAY, pyplot, save_png, write_table_figures
 
 #: how each run of ``kinematics.csv`` is drawn (others: matplotlib's colour cycle, solid)
 RUN_STYLES = {
@@ -188,9 +188,9 @@ def recovery_figure(recovery: dict, path: str | os.PathLike, title: str = "") ->
 
 #: calibration figure file name -> (function, the file it reads, its title for a named subject)
 CALIBRATION_FIGURES = {
-    "calibration_space.png": (calibration_space_figure, "kinematics.csv", "Calibration space of {subject}"),
-    "convergence.png": (convergence_figure, "doe.csv", "Calibration of {subject}: objective per evaluation"),
-    "sensitivity.png": (sensitivity_figure, "sensitivity.csv", "Sensitivity of {subject}'s fit at ±1 sd"),
+    "calibration_space.png": (calibration_space_figure, "kinematics.csv", "Calibration space of {label}"),
+    "convergence.png": (convergence_figure, "doe.csv", "Calibration of {label}: objective per evaluation"),
+    "sensitivity.png": (sensitivity_figure, "sensitivity.csv", "Sensitivity of {label}'s fit at ±1 sd"),
 }
 
 
@@ -198,13 +198,4 @@ def write_calibration_figures(calibration_dir: str | os.PathLike, out_dir: str |
                               subject: str = "") -> list[Path]:
     """The figures of :data:`CALIBRATION_FIGURES` from a calibration folder, into ``out_dir``
     (default ``<calibration_dir>/figures``). A missing or unreadable table is one InputError."""
-    calibration_dir = Path(calibration_dir)
-    out_dir = Path(out_dir) if out_dir is not None else calibration_dir / "figures"
-    written = []
-    for name, (draw, table, title) in CALIBRATION_FIGURES.items():
-        frame = read_result_table(calibration_dir / table, "calibration table")
-        try:
-            written.append(draw(frame, out_dir / name, title=title.format(subject=subject) if subject else ""))
-        except InputError as error:
-            raise InputError(calibration_dir / table, error.field, error.expected, error.found) from None
-    return written
+    return write_table_figures(calibration_dir, out_dir, CALIBRATION_FIGURES, "calibration table", subject)

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..figures import GS_DISPLAY, pyplot, read_result_table, save_png
+from ..figures import GS_DISPLAY, pyplot, save_png, write_table_figures
 from .validation import DOFS
 
 #: the secondary DOFs of :func:`kinematics_figure`, in panel order (names of :data:`.validation.DOFS`)
@@ -160,9 +160,9 @@ def loads_figure(forces: pd.DataFrame, path: str | os.PathLike, title: str = "",
 
 #: prediction figure file name -> (function, the file it reads, its title for a named trial)
 PREDICTION_FIGURES = {
-    "tracking.png": (tracking_figure, "pid.csv", "Prediction of {trial}: PID tracking"),
-    "kinematics.png": (kinematics_figure, "kinematics.csv", "Prediction of {trial}: secondary TF kinematics"),
-    "loads.png": (loads_figure, "forces.csv", "Prediction of {trial}: contact, ligament and muscle forces"),
+    "tracking.png": (tracking_figure, "pid.csv", "Prediction of {label}: PID tracking"),
+    "kinematics.png": (kinematics_figure, "kinematics.csv", "Prediction of {label}: secondary TF kinematics"),
+    "loads.png": (loads_figure, "forces.csv", "Prediction of {label}: contact, ligament and muscle forces"),
 }
 
 
@@ -170,13 +170,4 @@ def write_prediction_figures(prediction_dir: str | os.PathLike, out_dir: str | o
                              trial: str = "") -> list[Path]:
     """The figures of :data:`PREDICTION_FIGURES` from a prediction folder, into ``out_dir``
     (default ``<prediction_dir>/figures``). A missing or unreadable table is one InputError."""
-    prediction_dir = Path(prediction_dir)
-    out_dir = Path(out_dir) if out_dir is not None else prediction_dir / "figures"
-    written = []
-    for name, (draw, table, title) in PREDICTION_FIGURES.items():
-        frame = read_result_table(prediction_dir / table, "prediction table")
-        try:
-            written.append(draw(frame, out_dir / name, title=title.format(trial=trial) if trial else ""))
-        except InputError as error:
-            raise InputError(prediction_dir / table, error.field, error.expected, error.found) from None
-    return written
+    return write_table_figures(prediction_dir, out_dir, PREDICTION_FIGURES, "prediction table", trial)
