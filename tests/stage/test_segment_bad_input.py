@@ -87,6 +87,23 @@ def test_empty_label(tmp_path, small_ct):
     _assert_nothing_written(tmp_path / "out")
 
 
+def test_labels_left_out_are_warned_in_the_log(tmp_path, small_ct, caplog):
+    """A label the table names outside the knee's structures, and a missing tibia: warnings in the
+    log (they were notes inside qc.json only)."""
+    import logging
+
+    data = np.zeros((12, 12, 12), np.uint8)
+    data[3:9, 3:9, 3:6] = 1
+    data[3:9, 3:9, 6:9] = 2
+    labels = _write_nifti(tmp_path / "labels.nii.gz", data)
+    with caplog.at_level(logging.WARNING, logger="kneeflow.segment"):
+        run_segment(small_ct, tmp_path / "out", labels_path=labels,
+                    label_table_path=_table(tmp_path, [(1, "femur"), (2, "kneecap_bone")]))
+    messages = " ".join(r.getMessage() for r in caplog.records)
+    assert "label 2 'kneecap_bone' is not a knee structure and was ignored" in messages
+    assert "no tibia in the label map" in messages
+
+
 def test_label_map_without_table(tmp_path, small_ct):
     labels = _write_nifti(tmp_path / "labels.nii.gz", np.ones((12, 12, 12), np.uint8))
     with pytest.raises(InputError, match=r"label table: expected a label-name table"):

@@ -244,6 +244,12 @@ def run_segment(image_path, out_dir, labels_path=None, label_table_path=None,
     cad, cad_reports = load_cad_meshes(cad_paths, settings.cad_units)
     result = segment_knee(volume, cad, settings, label_map=label_map, image_path=image_path)
 
+    for note in result.label_map.notes:     # labels left out: said in the log, not only in qc.json
+        log.warning("%s", note)
+    missing = [b for b in ("femur", "tibia") if b not in result.label_map.names.values()]
+    if missing:
+        log.warning("no %s in the label map: its mesh, landmarks and the knee model that needs it are not made",
+                    " or ".join(missing))
     qc: dict = {"structures": {}, "registration": result.registration, "cad_repair": cad_reports,
                 "notes": list(result.label_map.notes), "timings_s": result.timings_s}
     for name, mesh in result.meshes.items():
