@@ -147,6 +147,17 @@ def test_trc_coordinates_in_the_wrong_unit_are_named(tmp_path):
     assert mio.read_trc(_write_trc(tmp_path / "ok.trc", ["A", "B", "C", "D"], pos * 1000, units="mm")).positions_m.shape
 
 
+def test_a_truncated_trc_is_an_error(tmp_path):
+    """A file that ends inside a row, short of its NumFrames, is truncated (was a warning, and the
+    stage went on with the frames it had)."""
+    pos = _positions(m=4)
+    path = _write_trc(tmp_path / "t.trc", ["A", "B", "C", "D"], pos * 1000)
+    text = path.read_text()
+    path.write_text(text[: text.rindex("\n", 0, len(text) // 2) + 25])       # stop inside a row mid-file
+    with pytest.raises(InputError, match=r"t\.trc: data: expected NumFrames=40 complete rows .*truncated"):
+        mio.read_trc(path)
+
+
 def test_trc_bad_inputs_name_file_and_field(tmp_path):
     pos = _positions()
     path = _write_trc(tmp_path / "t.trc", ["A", "B", "C"], pos, units="inches")

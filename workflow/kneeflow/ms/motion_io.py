@@ -320,6 +320,7 @@ def read_trc(path: str | os.PathLike, uniform_time: bool = True) -> MarkerTrajec
             raise InputError(path, f"line {line_no}", f"at most {width} values (Frame#, Time and "
                              f"X/Y/Z of {m} markers)", f"{sum(1 for c in cells if c.strip())} values")
         cells = cells[:width]
+        last_row_cells, last_line_no = len(cells), line_no
         time_cell = cells[1].strip() if len(cells) > 1 else ""
         if not time_cell:
             raise InputError(path, f"line {line_no} Time", "a time in seconds", "blank")
@@ -364,6 +365,9 @@ def read_trc(path: str | os.PathLike, uniform_time: bool = True) -> MarkerTrajec
             declared = int(float(num_frames))
         except ValueError:
             declared = None
+        if declared is not None and declared > len(rows) and last_row_cells < width:
+            raise InputError(path, "data", f"NumFrames={declared} complete rows (the file ends inside "
+                             f"line {last_line_no}: truncated?)", f"{len(rows)} rows, the last one cut short")
         if declared is not None and declared != len(rows):
             warnings.warn(f"{path}: NumFrames={declared} but {len(rows)} data rows were read",
                           stacklevel=2)
