@@ -173,3 +173,10 @@ def test_measured_translations_in_metres_under_mm_columns_are_named(tmp_path):
     path.write_text("time_s,tf_flexion_deg,tf_anterior_translation_mm,tf_superior_translation_mm\n"
                     "0,0,18.7,-26.7\n1,10,17.5,-26.1\n")
     assert read_kinematics_csv(path).tibiofemoral["anterior_translation_m"][0] == pytest.approx(0.0187)
+
+
+def test_a_folder_given_for_a_file_is_named_as_such(tmp_path, capsys):
+    assert main(["osim", str(tmp_path)]) == 2
+    assert "found a folder, not a file" in capsys.readouterr().err
+    assert main(["osim", str(tmp_path / "absent.osim")]) == 2
+    assert "found no such file" in capsys.readouterr().err
