@@ -180,3 +180,10 @@ def test_a_folder_given_for_a_file_is_named_as_such(tmp_path, capsys):
     assert "found a folder, not a file" in capsys.readouterr().err
     assert main(["osim", str(tmp_path / "absent.osim")]) == 2
     assert "found no such file" in capsys.readouterr().err
+
+
+def test_a_stage_check_of_a_config_value_names_the_config_file(tmp_path, capsys):
+    config = _config(tmp_path, {"knee": {"activation": 5}})
+    assert main(["knee", "passive-flexion", "--model", "absent.osim", "--max-flexion", "30", "--config", config,
+                 "--out", str(tmp_path / "out")]) == 2
+    assert f"kneeflow: error: {config}: knee.activation: expected a muscle activation" in capsys.readouterr().err

@@ -232,6 +232,20 @@ def _check_out(args) -> None:
         raise InputError(out, "--out", "an output folder (created when absent)", "an existing file")
 
 
+#: the sections of a --config file, as a stage's check names their fields (``knee.activation``)
+CONFIG_SECTIONS = ("demo", "segment", "ms", "knee", "knee_assembly", "calibration", "prediction")
+
+
+def _with_config_file(error: InputError, args) -> InputError:
+    """A stage's check of a config value names the field (``knee.activation``) but not the file:
+    the --config file it came from is added."""
+    config = getattr(args, "config", None)
+    section = error.field.split(".")[0].split(" ")[0]
+    if error.path is None and config and section in CONFIG_SECTIONS:
+        return InputError(config, error.field, error.expected, error.found)
+    return error
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="kneeflow", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"kneeflow {__version__}")
@@ -391,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         _check_folders(args)
         summary = args.func(args)
     except InputError as exc:
-        print(f"kneeflow: error: {exc}", file=sys.stderr)
+        print(f"kneeflow: error: {_with_config_file(exc, args)}", file=sys.stderr)
         return 2
     if summary is not None and not args.quiet:
         from .provenance import to_jsonable
