@@ -859,7 +859,8 @@ def solve_ik(model: OsimModel, markers: MarkerTrajectories, weights: Mapping[str
         zero = set(markers.all_zero_markers)
         msg = (f"{len(never)} marker(s) have no valid sample in the frames solved and are treated as "
                f"missing: {', '.join(mapping[n] for n in never)}"
-               + (" (all zeros in the trial)" if any(mapping[n] in zero for n in never) else ""))
+               + (" (no valid sample in the whole trial: every frame 0 or blank)"
+                  if any(mapping[n] in zero for n in never) else ""))
         warnings.warn(f"{markers.source}: {msg}", stacklevel=2)
         notes.append(msg)
         keep = [j for j, n in enumerate(used) if n not in never]
