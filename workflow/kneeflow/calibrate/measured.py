@@ -115,7 +115,7 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
     in_mm = [c for c in frame.columns if str(c).endswith("_translation_mm")]
     if in_mm:
         largest_mm = max(float(np.max(np.abs(pd.to_numeric(frame[c], errors="coerce")))) for c in in_mm)
-        if largest_mm < MIN_LARGEST_TRANSLATION_MM:
+        if 0.0 < largest_mm < MIN_LARGEST_TRANSLATION_MM:      # all exactly 0: a placeholder, not a unit
             raise InputError(path, f"columns {', '.join(in_mm)}", "translations in millimetres (a knee's over a "
                              f"trial reach more than {MIN_LARGEST_TRANSLATION_MM:g} mm)",
                              f"all within {largest_mm:.3g}: are they in metres (use _m columns)?")
