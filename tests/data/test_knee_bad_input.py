@@ -82,3 +82,20 @@ def test_non_convergence_reports_the_residual(dm_knee):
 
     with pytest.raises(EquilibriumError, match=r"did not converge at flexion 30.00 deg: largest residual .* on "):
         solve_equilibrium(dm_knee, np.deg2rad(30.0), settings=EquilibriumSettings(max_iterations=1))
+
+
+def test_a_mesh_missing_from_the_geometry_folder_is_noted(dm_dir, tmp_path):
+    """--geometry lacking one contact mesh: the mesh next to the model is used, and said so
+    (an assumption in qc.json and a log warning; it was silent)."""
+    from kneeflow.knee.model import knee_from_osim
+
+    folder = tmp_path / "geometry"
+    folder.mkdir()
+    for f in (dm_dir / "geometry").iterdir():
+        if f.name != "Tibial_Insert_contact.stl":
+            os.symlink(f, folder / f.name)
+    knee = knee_from_osim(dm_dir / "DM.osim", contact="ef", geometry_dir=folder)
+    notes = [a for a in knee.validation["assumptions"] if "not in the geometry folder" in a]
+    assert notes == [f"Tibial_Insert_contact.stl: not in the geometry folder {folder}, taken from {dm_dir / 'geometry'}"]
+    complete = knee_from_osim(dm_dir / "DM.osim", contact="ef", geometry_dir=dm_dir / "geometry")
+    assert not [a for a in complete.validation["assumptions"] if "not in the geometry folder" in a]

@@ -182,6 +182,24 @@ def _find_mesh(mesh_file: str, folders: list[Path]) -> Path:
                      "not found")
 
 
+def _meshes_outside(geometry_dir, osim: OsimModel, pairs: list[str], folders: list[Path]) -> list[str]:
+    """A note (also logged as a warning) for each contact mesh of ``pairs`` that the given
+    geometry folder lacks and that was taken from a folder next to the model instead."""
+    notes = []
+    for name in pairs:
+        force = osim.contact_forces[name]
+        for mesh_name in (force.casting_mesh, force.target_mesh):
+            mesh_file = osim.contact_meshes[mesh_name].mesh_file
+            try:
+                found = _find_mesh(mesh_file, folders)
+            except InputError:
+                continue                                  # derived (e.g. an offset cartilage): noted elsewhere
+            if Path(os.path.abspath(geometry_dir)) not in Path(os.path.abspath(found)).parents:   # links stay
+                notes.append(f"{mesh_file}: not in the geometry folder {geometry_dir}, taken from {found.parent}")
+                log.warning("%s", notes[-1])
+    return notes
+
+
 def _load_contact_mesh(mesh_file: str, folders: list[Path], derived_meshes: dict, field: str,
                        assumptions: list[str]) -> trimesh.Trimesh:
     """A contact mesh from the geometry folders, or, when the file is missing and
@@ -442,6 +460,8 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
         muscle_model=muscle_model, contacts=contacts, femur_frame=tfj.parent_offset,
         tibia_frame=tfj.child_offset, patella_frame=pfj.child_offset, posture=dict(posture or {}),
         gravity_bodies=sorted(distal), source=str(path)).finalize()
+    if geometry_dir:
+        assumptions += _meshes_outside(geometry_dir, osim, active, folders)
     from .validate import check_contact_geometry, check_ligament_attachments
     knee.validation = {"contact": check_contact_geometry(knee),
                        "ligament_attachments": check_ligament_attachments(knee, folders),
