@@ -99,6 +99,7 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
         raise InputError(path, "measured kinematics", "at least two rows of measured kinematics",
                          f"{len(frame)} row(s)")
     joints: dict[str, dict[str, np.ndarray]] = {"tf": {}, "pf": {}}
+    largest_mm: dict[str, float] = {}       # |translation| (mm) of each _mm column
     for column in frame.columns:
         prefix, _, rest = str(column).partition("_")
         if prefix not in joints or not rest:
@@ -112,13 +113,13 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
                              + ", ".join(GS_COLUMNS) + " (or _deg / _mm)", "unknown name")
         _check_range(path, f"{prefix}_{rest}", values)
         joints[prefix][rest] = values
-    in_mm = [c for c in frame.columns if str(c).endswith("_translation_mm")]
-    if in_mm:
-        largest_mm = max(float(np.max(np.abs(pd.to_numeric(frame[c], errors="coerce")))) for c in in_mm)
-        if 0.0 < largest_mm < MIN_LARGEST_TRANSLATION_MM:      # all exactly 0: a placeholder, not a unit
-            raise InputError(path, f"columns {', '.join(in_mm)}", "translations in millimetres (a knee's over a "
-                             f"trial reach more than {MIN_LARGEST_TRANSLATION_MM:g} mm)",
-                             f"all within {largest_mm:.3g}: are they in metres (use _m columns)?")
+        if str(column).endswith("_translation_mm"):
+            largest_mm[str(column)] = float(np.max(np.abs(values))) * 1e3
+    # columns of exact zeros are filler (no measurement of that DOF), not a unit mix-up
+    if largest_mm and 0.0 < max(largest_mm.values()) < MIN_LARGEST_TRANSLATION_MM:
+        raise InputError(path, f"columns {', '.join(largest_mm)}", "translations in millimetres (a knee's over a "
+                         f"trial reach more than {MIN_LARGEST_TRANSLATION_MM:g} mm)",
+                         f"all within {max(largest_mm.values()):.3g}: are they in metres (use _m columns)?")
     if "flexion_rad" not in joints["tf"]:
         raise InputError(path, "column tf_flexion_rad", "the measured knee flexion (tf_flexion_rad or tf_flexion_deg)",
                          f"columns: {', '.join(map(str, frame.columns))}")
