@@ -105,8 +105,8 @@ def all_targets():
         if "prediction_trial" in SUBJECTS[sid]:
             trial = SUBJECTS[sid]["prediction_trial"]
             targets += expand("results/{subject}/prediction/{trial}/{name}", subject=sid, trial=trial,
-                              name=["gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json",
-                                    "figures/tracking.png", "figures/kinematics.png", "figures/loads.png"])
+                              name=["gains.csv", "kinematics.csv", "kinematics.mot", "forces.csv", "pid.csv",
+                                    "qc.json", "figures/tracking.png", "figures/kinematics.png", "figures/loads.png"])
             if sid == "demo" and SUBJECTS[sid]["prediction_targets"] == DEMO_LUNGE:
                 targets += ["results/demo/prediction/lunge/validation.json",
                             "results/demo/prediction/lunge/figures/validation.png"]
@@ -177,5 +177,3 @@ def prediction_inputs(wildcards):
     files["muscle_forces"] = f"{loads}/muscle_forces.csv"
     return files
 
-
-PREDICTION_OUTPUTS = ["gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json"]

@@ -8,6 +8,7 @@ rule predict:
     output:
         gains="results/{subject}/prediction/{trial}/gains.csv",
         kinematics="results/{subject}/prediction/{trial}/kinematics.csv",
+        motion="results/{subject}/prediction/{trial}/kinematics.mot",
         forces="results/{subject}/prediction/{trial}/forces.csv",
         pid="results/{subject}/prediction/{trial}/pid.csv",
         qc=report("results/{subject}/prediction/{trial}/qc.json", category="Prediction",

@@ -3,6 +3,7 @@ file, the best point no worse than the initial model, clear errors for bad bound
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
@@ -127,3 +128,7 @@ def test_knee_simulate_with_calibrated_parameters(lenhart, tmp_path):
     assert any("pf_internal_rotation_rad" in w for w in qc["warnings"])     # the elastic trial's patella
     kin = pd.read_csv(out / "kinematics.csv")
     assert "measured_tf_anterior_translation_m" in kin.columns and "knee_add_r" in kin.columns
+    from kneeflow.ms.motion_io import read_storage
+    motion = read_storage(out / "kinematics.mot")                    # the trial over time, for OpenSim
+    assert motion.in_degrees and motion.n_rows == len(kin)
+    np.testing.assert_allclose(motion.column("knee_add_r"), np.degrees(kin["knee_add_r"]), rtol=1e-7, atol=1e-9)

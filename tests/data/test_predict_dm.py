@@ -49,6 +49,18 @@ def test_quadriceps_pid_holds_a_weight_bearing_flexion(dm_dir, tmp_path):
     assert len(table) == 3 and {"quadriceps_kp", "criterion_deg", "status"} <= set(table.columns)
     saved = json.loads((out / "qc.json").read_text())
     assert saved["rotation_tracked"] is False and saved["gains"]["quadriceps_kp"] > 0
+    # the motion for OpenSim: every DM.osim coordinate, rotations in degrees, equal to kinematics.csv
+    from kneeflow.ms.motion_io import read_storage
+    from kneeflow.ms.osim import parse_osim
+    model = parse_osim(dm_dir / "DM.osim")
+    motion = read_storage(out / "kinematics.mot")
+    kinematics = pd.read_csv(out / "kinematics.csv")
+    assert motion.in_degrees and motion.columns == list(model.coordinate_names)
+    np.testing.assert_allclose(motion.time_s, kinematics["time_s"], rtol=0, atol=1e-12)
+    for name in ("knee_flex_r", "knee_rot_r", "pf_tilt_r"):          # rotations: degrees
+        np.testing.assert_allclose(motion.column(name), np.degrees(kinematics[name]), rtol=1e-7, atol=1e-9)
+    for name in ("knee_ty_r", "pf_tx_r"):                           # translations: metres
+        np.testing.assert_allclose(motion.column(name), kinematics[name], rtol=1e-7, atol=1e-12)
 
 
 def test_bad_input(dm_dir, tmp_path):

@@ -168,8 +168,8 @@ def test_demo_lunge_prediction_runs_through(workdir):
     """The lunge prediction of the quick run: every output file, the tuning as configured,
     saturation reported, flexion tracked (within 1 deg RMS) and the validation written."""
     out = workdir / "results" / "demo" / "prediction" / "lunge"
-    for name in ("gains.csv", "kinematics.csv", "forces.csv", "pid.csv", "qc.json", "validation.json", "stress.csv",
-                 "figures/tracking.png", "figures/kinematics.png", "figures/loads.png", "figures/validation.png"):
+    for name in ("gains.csv", "kinematics.csv", "kinematics.mot", "forces.csv", "pid.csv", "qc.json",
+                 "validation.json", "stress.csv", "figures/tracking.png", "figures/kinematics.png", "figures/loads.png", "figures/validation.png"):
         assert (out / name).is_file(), name                     # stress.csv: the default FE insert contact
     assert list((out / "pressure").glob("*.ply")) and list((out / "stress").glob("*.vtu"))
     qc = json.loads((out / "qc.json").read_text())

@@ -122,7 +122,7 @@ def test_staged_outputs_replace_an_earlier_runs_own_files_only(tmp_path):
     files this run does not write are removed (a finite-element run's stress beside a later
     elastic-foundation run's results would look like its own), the user's files stay; a failed
     run changes nothing."""
-    from kneeflow.knee.stage import CONTACT_FIELD_OUTPUTS
+    from kneeflow.knee.stage import OPTIONAL_OUTPUTS
     from kneeflow.provenance import staged_directory
 
     out = tmp_path / "out"
@@ -132,11 +132,11 @@ def test_staged_outputs_replace_an_earlier_runs_own_files_only(tmp_path):
                  "notes.txt", "stress/mine.txt"):
         (out / name).write_text("old")
     with pytest.raises(RuntimeError):
-        with staged_directory(out, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+        with staged_directory(out, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
             (tmp / "qc.json").write_text("partial")
             raise RuntimeError("failed")
     assert (out / "qc.json").read_text() == "old" and (out / "stress.csv").exists()
-    with staged_directory(out, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+    with staged_directory(out, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
         (tmp / "qc.json").write_text("new")
         (tmp / "pressure" / "frame_9_knee.ply").write_text("new")
     assert (out / "qc.json").read_text() == "new" and (out / "pressure" / "frame_9_knee.ply").read_text() == "new"

@@ -286,11 +286,11 @@ def read_calibrated_flexion_range(path) -> tuple[float, float] | None:
 def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir, config_section: dict | None = None,
                          geometry_dir=None) -> dict:
     """Any trial with given parameters (``kneeflow knee simulate``): the knee stage's files
-    (kinematics.csv with the measured columns alongside, forces.csv, pressure maps, qc.json with
-    the RMS per DOF). Without ``config_section`` (None), the settings the parameters were
+    (kinematics.csv with the measured columns alongside, kinematics.mot, forces.csv, pressure
+    maps, qc.json with the RMS per DOF). Without ``config_section`` (None), the settings the parameters were
     calibrated with (``calibrated.yaml``'s provenance: contact, loads, posture, gravity, ...)."""
     from ..knee.equilibrium import EquilibriumError
-    from ..knee.stage import CONTACT_FIELD_OUTPUTS, forces_table, kinematics_table, write_pressure_maps
+    from ..knee.stage import OPTIONAL_OUTPUTS, forces_table, kinematics_table, write_motion, write_pressure_maps
     from .parameters import apply_parameters
     from .trial import DOFS, kinematic_error, simulate_trial
 
@@ -328,8 +328,9 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
           "provenance": provenance(section, {"knee": knee_path, "trial": trial_path,
                                              **({"params": params_path} if values else {}),
                                              **({"loads": loads_path} if loads.source else {})})}
-    with staged_directory(out_dir, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+    with staged_directory(out_dir, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
         kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
+        write_motion(knee, result, tmp / "kinematics.mot")
         forces_table(knee, result).to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
         qc["pressure_maps"] = write_pressure_maps(knee, result, [len(frames) - 1], tmp / "pressure")
         write_json(tmp / "qc.json", qc)

@@ -8,8 +8,10 @@ centre of pressure (``_cop_x_m`` ..., casting-body frame; empty without contact)
 contact area, peak and area-weighted 95th-percentile pressure, and every muscle's tension. Pressure maps: the casting mesh of
 each contact pair with a per-face ``pressure_pa`` property (PLY, metres, casting-body frame),
 at the chosen frames. With finite-element contact also ``stress.csv`` and ``stress/<frame>.vtu``
-(von Mises stress of the insert or button, ParaView). Everything is written to a staging folder
-and moved into place only when the whole simulation succeeded.
+(von Mises stress of the insert or button, ParaView). A simulation over time (a measured trial,
+a prediction) also writes ``kinematics.mot``: every coordinate of the knee's ``.osim`` per frame,
+for playing the result on that model in OpenSim (:func:`write_motion`). Everything is written to
+a staging folder and moved into place only when the whole simulation succeeded.
 """
 
 from __future__ import annotations
@@ -38,6 +40,30 @@ def kinematics_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
         row.update({k: float(v[0]) for k, v in gs.items()})
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def write_motion(knee: KneeModel, result: SimulationResult, path: Path) -> Path | None:
+    """Write the frames of ``result`` as an OpenSim motion (``.mot``) for the knee's ``.osim``.
+
+    Every coordinate of the model is a column (flexion and the secondary coordinates as solved,
+    the others at the knee's posture or default), rotations in degrees (``inDegrees=yes``),
+    translations in metres, time from the frames' ``time_s`` labels: load it onto the model in
+    the OpenSim GUI (File > Load Motion) to play the result. ``None`` (nothing written) when the
+    frames carry no increasing ``time_s`` (passive flexion and laxity tests are indexed by angle
+    or load, not time).
+    """
+    from ..ms.motion_io import write_storage
+
+    time_s = np.array([label.get("time_s", np.nan) for label in result.labels], dtype=float)
+    if len(time_s) == 0 or not np.isfinite(time_s).all() or np.any(np.diff(time_s) <= 0):
+        return None
+    flexion_rad = np.array([state.flexion_rad for state in result.states])
+    secondary = np.array([state.q for state in result.states])
+    values = knee.coordinate_matrix(flexion_rad, secondary)
+    names = knee.osim.coordinate_names
+    rotational = np.array([knee.osim.coordinates[c].motion_type == "rotational" for c in names])
+    values[:, rotational] = np.degrees(values[:, rotational])
+    return write_storage(path, time_s, names, values, in_degrees=True, name=f"kneeflow_{result.name}")
 
 
 def forces_table(knee: KneeModel, result: SimulationResult) -> pd.DataFrame:
@@ -121,9 +147,10 @@ def write_stress(knee: KneeModel, result: SimulationResult, frames, folder: Path
     return pd.DataFrame(rows)
 
 
-#: the contact-field outputs of a knee simulation whose files depend on its settings (frames,
-#: contact model): an earlier run's that a new run does not write are removed (staged_directory)
-CONTACT_FIELD_OUTPUTS = ("pressure/*.ply", "stress.csv", "stress/*.vtu")
+#: the outputs of a knee simulation that depend on its settings (frames, contact model) or its
+#: frames (a motion needs times): an earlier run's that a new run does not write are removed
+#: (staged_directory)
+OPTIONAL_OUTPUTS = ("pressure/*.ply", "stress.csv", "stress/*.vtu", "kinematics.mot")
 
 
 def _knee_section(config_section: dict | None) -> dict:
@@ -207,7 +234,7 @@ def run_simulation(model_path, out_dir, simulation: str, geometry_dir=None, cont
         "pressure_frames": [int(f) for f in frames],
         "provenance": provenance(section, {"model": model_path}),
     }
-    with staged_directory(out_dir, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+    with staged_directory(out_dir, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
         kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
         qc["pressure_maps"] = write_pressure_maps(knee, result, frames, tmp / "pressure")

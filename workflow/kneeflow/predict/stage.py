@@ -3,6 +3,7 @@
 * ``gains.csv``: the controller-gain design (maximin Latin hypercube, scikit-optimize): one row
   per candidate, its gains, tracking RMS, status; ``qc.json`` names the best;
 * ``kinematics.csv``: Grood & Suntay TF and PF coordinates and the ``.osim`` coordinates per step;
+* ``kinematics.mot``: every coordinate of the knee's ``.osim`` per step, to play in OpenSim;
 * ``forces.csv``: contact (TF medial, lateral, total; PF), every ligament bundle, every muscle,
   both PID actuators;
 * ``pid.csv``: targets, outputs, errors and saturation of both controllers;
@@ -286,7 +287,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
                    geometry_dir=None, workers: int = 1) -> dict:
     """Tune the gains, run the best, write the files into ``out_dir``; return the QC summary."""
     from ..calibrate.stage import read_calibrated, read_calibrated_flexion_range
-    from ..knee.stage import CONTACT_FIELD_OUTPUTS, write_pressure_maps, write_stress
+    from ..knee.stage import OPTIONAL_OUTPUTS, write_motion, write_pressure_maps, write_stress
 
     section = checked_section(config_section)
     t0 = time.perf_counter()
@@ -364,9 +365,10 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
                                   **({"loads_id": Path(loads_path) / "id.csv",
                                       "loads_muscles": Path(loads_path) / "muscle_forces.csv"} if loads.source else {})}),
     }
-    with staged_directory(out_dir, subdirs=("pressure",), owned=CONTACT_FIELD_OUTPUTS) as tmp:
+    with staged_directory(out_dir, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
         table.to_csv(tmp / "gains.csv", index=False, float_format="%.6g")
         kinematics.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
+        write_motion(knee, sim, tmp / "kinematics.mot")
         forces.to_csv(tmp / "forces.csv", index=False, float_format="%.6g")
         pid.to_csv(tmp / "pid.csv", index=False, float_format="%.9g")
         qc["pressure_maps"] = write_pressure_maps(knee, sim, frames, tmp / "pressure")
