@@ -99,3 +99,21 @@ def test_a_mesh_missing_from_the_geometry_folder_is_noted(dm_dir, tmp_path):
     assert notes == [f"Tibial_Insert_contact.stl: not in the geometry folder {folder}, taken from {dm_dir / 'geometry'}"]
     complete = knee_from_osim(dm_dir / "DM.osim", contact="ef", geometry_dir=dm_dir / "geometry")
     assert not [a for a in complete.validation["assumptions"] if "not in the geometry folder" in a]
+
+
+def _holed(mesh):
+    """The mesh with its lowest fifth of faces (by height) removed: an open shell, beyond repair."""
+    height = mesh.triangles_center[:, 1]
+    mesh.update_faces(height > np.quantile(height, 0.2))
+    return mesh
+
+
+def test_open_insert_solid_is_named(dm_dir, tmp_path):
+    """Finite-element contact on an insert whose solid is open: the message names the open solid
+    (it blamed the contact mesh, saying no closed mesh carried it)."""
+    from kneeflow.knee.model import knee_from_osim
+
+    folder = _geometry_with(tmp_path, dm_dir, "Tibial_Insert_decimated.stl", _holed)
+    with pytest.raises(InputError, match=r"knee_contact: fe.*Tibial_Insert_decimated.stl, which carries it, is not "
+                                         r"a closed solid: open boundaries of \["):
+        knee_from_osim(dm_dir / "DM.osim", contact={"knee_contact": "fe", "default": "ef"}, geometry_dir=folder)

@@ -385,12 +385,12 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
                                                assumptions)
         if pair_models[name] != "fe":
             continue
-        solid, nearest = _casting_solid(osim, cast, cast_meshes[name], folders)
+        solid, nearest, unusable = _casting_solid(osim, cast, cast_meshes[name], folders)
         if solid is not None:
             solids[name] = solid
             continue
-        found = (f"the nearest closed mesh, {nearest[0]}, {nearest[1] * 1e3:.2f} mm from it: a cartilage layer "
-                 "on bone" if nearest else "no closed mesh on that frame")
+        found = unusable or (f"the nearest closed mesh, {nearest[0]}, {nearest[1] * 1e3:.2f} mm from it: a "
+                             "cartilage layer on bone" if nearest else "no closed mesh on that frame")
         if name in named_contact_pairs(contact, active):
             raise InputError(cast.mesh_file, f"contact: {name}: fe",
                              f"a closed solid on frame {cast.frame} whose boundary carries the contact surface "
@@ -477,15 +477,16 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
 FE_SURFACE_ON_SOLID_M = 0.25e-3
 
 
-def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh,
-                   folders: list[Path]) -> tuple[trimesh.Trimesh | None, tuple[str, float] | None]:
+def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh, folders: list[Path]
+                   ) -> tuple[trimesh.Trimesh | None, tuple[str, float] | None, str | None]:
     """The closed solid (e.g. the tibial insert) whose boundary carries a casting contact surface:
     among the casting body's meshes on the contact mesh's frame, the closed one nearest the
     surface, if within :data:`FE_SURFACE_ON_SOLID_M`, in the contact mesh's frame (finite-element
     contact needs the whole deformable part). Returns (solid or None, (nearest closed mesh file,
-    its median distance in m) or None)."""
+    its median distance in m) or None, why the mesh carrying the surface is unusable, when one
+    carries it but is open beyond repair, or None)."""
     from ..geometry import SurfaceQuery
-    best, nearest = None, None
+    best, nearest, unusable = None, None, None
     for geom in osim.bodies[cast.body].geometry:
         if not geom.mesh_file or geom.frame != cast.frame or geom.mesh_file == cast.mesh_file:
             continue
@@ -497,12 +498,15 @@ def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh,
             from ..meshio import repair_closed_mesh
             try:
                 mesh, _ = repair_closed_mesh(mesh, geom.mesh_file, f"{cast.body} geometry")
-            except InputError:
+            except InputError as exc:
+                d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
+                if d <= FE_SURFACE_ON_SOLID_M:
+                    unusable = f"{geom.mesh_file}, which carries it, is not a closed solid: {exc.found}"
                 continue
         d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
         if nearest is None or d < nearest[1]:
             best, nearest = mesh, (geom.mesh_file, d)
-    return (best if nearest is not None and nearest[1] <= FE_SURFACE_ON_SOLID_M else None), nearest
+    return (best if nearest is not None and nearest[1] <= FE_SURFACE_ON_SOLID_M else None), nearest, unusable
 
 
 def _distal_bodies(model: OsimModel, body: str) -> set[str]:
