@@ -157,16 +157,16 @@ properties:
       tuning_points: {type: integer, minimum: 1, maximum: 1000, default: 20, description: "Latin hypercube of controller gains"}
       seed: {type: integer, minimum: 0, default: 0}
       min_flexion_deg: {type: number, minimum: 0, maximum: 120, default: 20, description: "the weight-bearing window starts and ends here"}
-      quadriceps_limits_n: {type: array, items: {type: number}, minItems: 2, maxItems: 2, description: "[lower, upper] N; below 0 the hamstrings"}
-      rotation_limits_nm: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
-      quadriceps_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3, description: "[[kp], [ki], [kd]] bounds, N/rad ..."}
-      rotation_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3}
-      quadriceps_floor_n: {type: number, minimum: 0, maximum: 2000}
+      quadriceps_limits_n: {type: array, items: {type: number}, minItems: 2, maxItems: 2, default: [-1000, 6000], description: "[lower, upper] N; below 0 the hamstrings"}
+      rotation_limits_nm: {type: array, items: {type: number}, minItems: 2, maxItems: 2, default: [-30, 30], description: "[lower, upper] N m of the internal-external torque"}
+      quadriceps_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3, default: [[1000, 10000], [500, 10000], [0, 300]], description: "[[kp], [ki], [kd]] bounds, N/rad ..."}
+      rotation_gain_bounds: {type: array, items: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2}, minItems: 3, maxItems: 3, default: [[100, 3000], [100, 10000], [0, 5]], description: "[[kp], [ki], [kd]] bounds, N m/rad ..."}
+      quadriceps_floor_n: {type: number, minimum: 0, maximum: 2000, default: 100, description: "quadriceps tone kept when the controller asks for hamstrings, N"}
       target_lowpass_hz: {type: number, minimum: 0, maximum: 50, default: 6, description: "0: the measured targets unfiltered"}
       max_tracking_error_deg: {type: number, exclusiveMinimum: 0, maximum: 180, default: 20, description: "a flexion further than this from its target stops the simulation as diverged"}
       feed_forward: {type: boolean, default: true}
-      activation: {type: number, minimum: 0, maximum: 1}
-      damping_nm_s: {type: number, minimum: 0}
+      activation: {type: number, minimum: 0, maximum: 1, default: 0.02, description: "muscles without a tension in the loads"}
+      damping_nm_s: {type: number, minimum: 0, default: 0}
       inertia_kgm2: {type: number, exclusiveMinimum: 0}
       hip_medial_lateral_load_n: {type: number, minimum: -100, maximum: 100, default: 0, description: "a small medial-lateral hip load stabilising varus-valgus, N, positive medial (applied as its reaction at the ankle); 0: none"}
       shank_length_m: {type: number, minimum: 0.2, maximum: 0.7, description: "the hip load's lever, knee to ankle centre (default: from the loads' scaled model)"}
@@ -184,5 +184,5 @@ properties:
           force_direction: {enum: [casting, target]}
           grid_spacing_m: {type: number, exclusiveMinimum: 0, maximum: 0.005}
       equilibrium: {type: object}
-      max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1}
+      max_failed_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.5, description: "share of the gain candidates that may fail"}
       workers: {type: integer, minimum: 1}

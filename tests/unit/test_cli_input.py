@@ -187,3 +187,25 @@ def test_a_stage_check_of_a_config_value_names_the_config_file(tmp_path, capsys)
     assert main(["knee", "passive-flexion", "--model", "absent.osim", "--max-flexion", "30", "--config", config,
                  "--out", str(tmp_path / "out")]) == 2
     assert f"kneeflow: error: {config}: knee.activation: expected a muscle activation" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("config, option, expected", [
+    ({"prediction": {"workers": 2}}, [], 2),                 # the config's prediction.workers
+    ({"prediction": {"workers": 2}}, ["--workers", "3"], 3),  # --workers overrides it
+    ({}, [], 1),
+])
+def test_predict_workers_from_the_config_or_the_option(tmp_path, monkeypatch, config, option, expected):
+    """prediction.workers (in the schema) was accepted and then ignored: --workers defaulted to 1."""
+    import kneeflow.predict.stage as stage
+    from kneeflow.cli import main
+
+    seen = {}
+
+    def fake_prediction(*args, workers=1, **kwargs):
+        seen["workers"] = workers
+        raise InputError(None, "stop", "nothing")
+
+    monkeypatch.setattr(stage, "run_prediction", fake_prediction)
+    args = ["-q", "predict", "--knee", "k", "--params", "none", "--trial", "t", "--loads", "none",
+            "--out", str(tmp_path / "out"), "--config", str(_config(tmp_path, config)), *option]
+    assert main(args) == 2 and seen == {"workers": expected}

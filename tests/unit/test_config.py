@@ -142,3 +142,40 @@ def test_snakemake_lint_is_clean(repo, tmp_path):
     result = subprocess.run([str(snakemake), "--lint", "-d", str(tmp_path), "-s", str(repo / "Snakefile")],
                             capture_output=True, text=True)
     assert result.returncode == 0 and "Congratulations" in result.stdout + result.stderr, result.stdout[-3000:]
+
+
+def _schema_defaults(schemas, section: str) -> dict:
+    schema = yaml.safe_load((schemas / "config.schema.yaml").read_text())
+    return {k: v["default"] for k, v in schema["properties"][section]["properties"].items() if "default" in v}
+
+
+def test_schema_defaults_are_the_stages_defaults(schemas):
+    """What a config leaves out is the same in the workflow (the schema fills it in) and in the
+    commands and Python API (the stage's own default), so a command without --config runs as the
+    workflow does: the prediction's time step was 0.01 s in the schema and 0.02 s in the stage."""
+    import dataclasses
+
+    import numpy as np
+
+    from kneeflow.calibrate.calibrate import CalibrationSettings
+    from kneeflow.calibrate.trial import TrialLoads
+    from kneeflow.knee.spec import DEFAULT_CONTACT
+    from kneeflow.predict.stage import DEFAULTS, checked_section
+
+    calibration = {f.name: f.default for f in dataclasses.fields(CalibrationSettings)
+                   if f.default is not dataclasses.MISSING}
+    calibration.update(activation=TrialLoads.activation, gravity=TrialLoads.gravity, frame_stride=1,
+                       contact=DEFAULT_CONTACT)
+    schema = _schema_defaults(schemas, "calibration")
+    schema.pop("points_per_job")              # the workflow's design chunking: no command reads it
+    assert set(schema) <= set(calibration), set(schema) - set(calibration)
+    for key, value in schema.items():
+        assert value == calibration[key], (f"calibration.{key}", value, calibration[key])
+
+    schema = _schema_defaults(schemas, "prediction")
+    assert set(DEFAULTS) <= set(schema) <= set(DEFAULTS) | {"contact"}, set(DEFAULTS) ^ set(schema)
+    filled = checked_section({})
+    for key, value in DEFAULTS.items():
+        np.testing.assert_array_equal(np.asarray(schema[key], float), np.asarray(value, float), err_msg=key)
+        np.testing.assert_array_equal(np.asarray(filled[key], float), np.asarray(value, float), err_msg=key)
+    assert schema["contact"] == DEFAULT_CONTACT

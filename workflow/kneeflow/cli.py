@@ -150,8 +150,9 @@ def _cmd_predict(args) -> dict:
     from .predict.stage import run_prediction
 
     section = dict(_read_config(args.config).get("prediction", {}))
+    workers = args.workers if args.workers is not None else int(section.get("workers", 1))
     qc = run_prediction(args.knee, args.params, args.trial, args.loads, args.out, section,
-                        geometry_dir=args.geometry, workers=args.workers)
+                        geometry_dir=args.geometry, workers=workers)
     summary = {k: qc[k] for k in ("tracking", "gains", "steps", "tuning_failed", "wall_s")}
     return summary | _plot(args.out)
 
@@ -371,8 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--loads", required=True, help="the musculoskeletal stage's trial folder (id.csv, "
                                                       "muscle_forces.csv, scaled_model.json), or 'none'")
     pred.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
-    pred.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"), default=1,
-                      help="processes for the gain tuning (the numbers do not depend on it)")
+    pred.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"),
+                      help="processes for the gain tuning (default: the config's prediction.workers, else 1; "
+                           "the numbers do not depend on it)")
     pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, forces.csv, pid.csv, "
                                                     "pressure/, qc.json, figures/)")
     pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")

@@ -90,8 +90,8 @@ def settings_from_config(section: dict) -> CalibrationSettings:
 
 def trial_loads_from_config(loads_path, section: dict) -> TrialLoads:
     """The trial's loads: a muscle_forces.csv, or 'none' (muscles at ``activation``)."""
-    kwargs = {"activation": float(section.get("activation", 0.02)), "gravity": bool(section.get("gravity", True)),
-              "posture": dict(section.get("posture") or {})}
+    kwargs = {"activation": float(section.get("activation", TrialLoads.activation)),
+              "gravity": bool(section.get("gravity", TrialLoads.gravity)), "posture": dict(section.get("posture") or {})}
     if loads_path is None or str(loads_path).lower() == "none":
         return TrialLoads(**kwargs)
     return read_muscle_forces(loads_path, **kwargs)

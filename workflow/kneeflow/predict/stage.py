@@ -63,6 +63,15 @@ ROTATION_GAIN_BOUNDS = [[100.0, 3000.0], [100.0, 10000.0], [0.0, 5.0]]
 HIP_LOAD_LIMIT_N = 100.0
 #: the hip load lever's source when the config gives it
 LEVER_FROM_CONFIG = "config (prediction.shank_length_m)"
+#: the ``prediction:`` settings a config leaves out (:func:`checked_section` fills them in): the
+#: workflow's (config/config.yaml), so ``kneeflow predict`` without ``--config`` runs as the
+#: workflow does; the schema's defaults are the same (tests/unit/test_config.py checks)
+DEFAULTS = {"time_step_s": 0.01, "tuning_points": 20, "seed": 0, "min_flexion_deg": 20.0,
+            "quadriceps_limits_n": (-1000.0, 6000.0), "rotation_limits_nm": (-30.0, 30.0),
+            "quadriceps_gain_bounds": QUADRICEPS_GAIN_BOUNDS, "rotation_gain_bounds": ROTATION_GAIN_BOUNDS,
+            "target_lowpass_hz": 6.0, "feed_forward": True, "max_tracking_error_deg": 20.0,
+            "hip_medial_lateral_load_n": 0.0, "activation": 0.02, "damping_nm_s": 0.0,
+            "quadriceps_floor_n": QUADRICEPS_FLOOR_N, "max_failed_fraction": 0.5}
 
 
 def time_spans(times_s: np.ndarray, step_s: float) -> str:
@@ -86,7 +95,7 @@ def outside_calibrated_range(targets: Targets, section: dict, flexion_range_deg:
     if flexion_range_deg is None:
         return None
     low, high = flexion_range_deg
-    step = float(section.get("time_step_s", 0.02))
+    step = float(section["time_step_s"])
     t, flexion, _ = step_targets(targets, section)
     degrees = np.rad2deg(flexion)
     outside = np.flatnonzero((degrees < low - 1e-6) | (degrees > high + 1e-6))
@@ -102,27 +111,28 @@ def outside_calibrated_range(targets: Targets, section: dict, flexion_range_deg:
 
 
 def checked_section(config_section: dict | None) -> dict:
-    """The ``prediction`` config section checked (unknown keys, step, gain bounds, limits), bounds as arrays."""
-    section = dict(config_section or {})
-    unknown = sorted(set(section) - SECTION_KEYS)
+    """The ``prediction`` config section checked (unknown keys, step, gain bounds, limits), bounds as
+    arrays, with :data:`DEFAULTS` for the settings it leaves out."""
+    given = dict(config_section or {})
+    unknown = sorted(set(given) - SECTION_KEYS)
     if unknown:
         raise InputError(None, f"prediction config: {', '.join(unknown)}", f"only {', '.join(sorted(SECTION_KEYS))}")
-    step = float(section.get("time_step_s", 0.02))
+    section = {**DEFAULTS, **given}
+    step = float(section["time_step_s"])
     if not 1e-4 <= step <= 0.1:
         raise InputError(None, "prediction.time_step_s", "a time step between 0.0001 and 0.1 s", step)
-    for key, default in (("quadriceps_gain_bounds", QUADRICEPS_GAIN_BOUNDS),
-                         ("rotation_gain_bounds", ROTATION_GAIN_BOUNDS)):
-        bounds = np.asarray(section.get(key, default), float)
+    for key in ("quadriceps_gain_bounds", "rotation_gain_bounds"):
+        bounds = np.asarray(section[key], float)
         if bounds.shape != (3, 2) or np.any(bounds[:, 0] > bounds[:, 1]) or np.any(bounds < 0):
             raise InputError(None, f"prediction.{key}", "[[kp_lo, kp_hi], [ki_lo, ki_hi], [kd_lo, kd_hi]], "
                              "0 <= lower <= upper", bounds.tolist())
         section[key] = bounds
-    for key, default in (("quadriceps_limits_n", (-1000.0, 6000.0)), ("rotation_limits_nm", (-15.0, 15.0))):
-        low, high = map(float, section.get(key, default))
+    for key in ("quadriceps_limits_n", "rotation_limits_nm"):
+        low, high = map(float, section[key])
         if not low < high:
             raise InputError(None, f"prediction.{key}", "[lower, upper] with lower < upper", [low, high])
         section[key] = (low, high)
-    hip_load = section.get("hip_medial_lateral_load_n", 0.0)
+    hip_load = section["hip_medial_lateral_load_n"]
     if not isinstance(hip_load, (int, float)) or not np.isfinite(hip_load) or abs(hip_load) > HIP_LOAD_LIMIT_N:
         raise InputError(None, "prediction.hip_medial_lateral_load_n",
                          f"a small medial-lateral hip load in N, |load| <= {HIP_LOAD_LIMIT_N:g} (positive medial)",
@@ -152,7 +162,7 @@ def hip_load_lever(knee, scaled_model_json: Path | None) -> tuple[float, str]:
 
 def hip_load_record(section: dict, lever_source: str = LEVER_FROM_CONFIG) -> str | dict:
     """qc.json's record of the medial-lateral hip load: its size, lever (and its source) and how it is applied."""
-    force = float(section.get("hip_medial_lateral_load_n", 0.0))
+    force = float(section["hip_medial_lateral_load_n"])
     if not force:
         return "none (prediction.hip_medial_lateral_load_n 0: varus-valgus held by contact and ligaments)"
     lever = float(section["shank_length_m"])
@@ -178,8 +188,8 @@ def weight_bearing_window(targets: Targets, min_flexion_deg: float) -> tuple[flo
 def step_targets(targets: Targets, section: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The simulation's times (s), target flexion and rotation (rad, or None): the targets over
     their weight-bearing window (``min_flexion_deg``) resampled at ``time_step_s`` (linear)."""
-    window = weight_bearing_window(targets, float(section.get("min_flexion_deg", 20.0)))
-    t = np.arange(window[0], window[1] + 1e-9, float(section.get("time_step_s", 0.02)))
+    window = weight_bearing_window(targets, float(section["min_flexion_deg"]))
+    t = np.arange(window[0], window[1] + 1e-9, float(section["time_step_s"]))
     flexion = np.interp(t, targets.time_s, targets.flexion_rad)
     rotation = (np.interp(t, targets.time_s, targets.internal_rotation_rad)
                 if targets.internal_rotation_rad is not None else None)
@@ -191,10 +201,10 @@ def _controller_settings(section: dict, vector: np.ndarray) -> ControllerSetting
                               quadriceps_limits_n=section["quadriceps_limits_n"],
                               rotation_gains=PIDGains(*map(float, vector[3:6])) if len(vector) > 3 else
                               PIDGains(0.0), rotation_limits_nm=section["rotation_limits_nm"],
-                              damping_nm_s=float(section.get("damping_nm_s", 0.0)),
-                              quadriceps_floor_n=float(section.get("quadriceps_floor_n", QUADRICEPS_FLOOR_N)),
-                              feed_forward=bool(section.get("feed_forward", True)),
-                              max_tracking_error_rad=np.deg2rad(float(section.get("max_tracking_error_deg", 20.0))))
+                              damping_nm_s=float(section["damping_nm_s"]),
+                              quadriceps_floor_n=float(section["quadriceps_floor_n"]),
+                              feed_forward=bool(section["feed_forward"]),
+                              max_tracking_error_rad=np.deg2rad(float(section["max_tracking_error_deg"])))
 
 
 def run_controlled(vector, spec, values, targets, loads, section) -> LoadControlledResult:
@@ -207,7 +217,7 @@ def run_controlled(vector, spec, values, targets, loads, section) -> LoadControl
     settings = _controller_settings(section, np.asarray(vector, float))
     settings.inertia_kgm2 = settings.inertia_kgm2 or flexion_inertia(knee, flexion[0])
     trial_loads_at = loads_with_inertia(knee, loads, targets, settings.inertia_kgm2)
-    hip_load = float(section.get("hip_medial_lateral_load_n", 0.0))
+    hip_load = float(section["hip_medial_lateral_load_n"])
 
     def loads_at(time_s: float):
         return with_hip_medial_lateral_load(trial_loads_at(time_s), knee, hip_load, section.get("shank_length_m"))
@@ -296,8 +306,8 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
     spec = knee_spec_from_config(knee_path, section, geometry_dir)
     values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
-    targets = lowpass_targets(read_targets(trial_path), float(section.get("target_lowpass_hz", 6.0)))
-    loads = read_trial_loads(loads_path, float(section.get("activation", 0.02)))
+    targets = lowpass_targets(read_targets(trial_path), float(section["target_lowpass_hz"]))
+    loads = read_trial_loads(loads_path, float(section["activation"]))
     # the flexion inertia of the shank and foot from the musculoskeletal model (the knee model's
     # bodies may be truncated by the CT's field of view)
     scaled = Path(loads_path) / "scaled_model.json" if loads.source else None
@@ -311,10 +321,10 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
                          f"{targets.time_s[0]:g}-{targets.time_s[-1]:g} s")
     outside = outside_calibrated_range(targets, section, read_calibrated_flexion_range(params_path) if values
                                        else None, params_path)
-    n = int(section.get("tuning_points", 20))
-    table = tune_gains(spec, values, targets, loads, section, n, int(section.get("seed", 0)), workers)
+    n = int(section["tuning_points"])
+    table = tune_gains(spec, values, targets, loads, section, n, int(section["seed"]), workers)
     ok = table[table["status"] == "ok"]
-    if ok.empty or len(ok) < (1 - float(section.get("max_failed_fraction", 0.5))) * n:
+    if ok.empty or len(ok) < (1 - float(section["max_failed_fraction"])) * n:
         raise InputError(trial_path, "prediction", "controller gains with which the simulation runs through",
                          f"{n - len(ok)} of {n} candidates failed: "
                          + "; ".join(sorted(set(table.loc[table['status'] != 'ok', 'message'].str[:600]))[:3]))
@@ -325,7 +335,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
     from ..calibrate.parameters import apply_parameters
     knee = apply_parameters(cached_knee(spec), values)
     result = run_controlled(vector, spec, values, targets, loads, section)
-    step = float(section.get("time_step_s", 0.02))
+    step = float(section["time_step_s"])
     for name, flags, limits in (("quadriceps", result.quadriceps_saturated, section["quadriceps_limits_n"]),
                                 ("internal-external torque", result.rotation_saturated, section["rotation_limits_nm"])):
         if flags.any():
@@ -338,7 +348,7 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
     qc = {
         "trial": str(trial_path), "steps": len(result.time_s),
         "window_s": [float(result.time_s[0]), float(result.time_s[-1])],
-        "min_flexion_deg": float(section.get("min_flexion_deg", 20.0)), "time_step_s": float(section.get("time_step_s", 0.02)),
+        "min_flexion_deg": float(section["min_flexion_deg"]), "time_step_s": float(section["time_step_s"]),
         "tracking": result.tracking_rms(), "rotation_tracked": targets.internal_rotation_rad is not None,
         "gains": dict(zip(gain_columns, map(float, vector))), "tuning_candidates": n,
         "tuning_failed": int(n - len(ok)),
