@@ -22,7 +22,7 @@ segment:
   metal_exclusion_mm: 1.0       # bone voxels this close to metal are metal blooming
   separation_depth_mm: 2.5      # watershed markers: bone cores this deep
   taubin_iterations: 10
-  face_count:                   # decimation targets
+  face_count:                   # decimation targets (faces; 0: not decimated)
     femur: 20000
     tibia: 20000
     patella: 8000

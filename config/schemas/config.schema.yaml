@@ -37,7 +37,11 @@ properties:
       taubin_iterations: {type: integer, minimum: 0, maximum: 200, default: 10}
       face_count:
         type: object
-        additionalProperties: {type: integer, minimum: 500, maximum: 2000000}
+        description: "decimation target (faces) per structure; 0: not decimated"
+        additionalProperties:
+          anyOf:
+            - {const: 0}
+            - {type: integer, minimum: 500, maximum: 2000000}
       icp:
         type: object
         additionalProperties: false

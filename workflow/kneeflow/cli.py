@@ -303,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--config", help="YAML config; its 'ms:' section is used")
     ms.set_defaults(func=_cmd_ms)
 
-    knee = sub.add_parser("knee", help="knee model: passive flexion and laxity simulations (quasi-static)")
+    knee = sub.add_parser("knee", help="knee model: assemble one from a segmentation; passive flexion, laxity and "
+                                       "measured-trial simulations (quasi-static)")
     knee_sub = knee.add_subparsers(dest="knee_command", required=True)
     assemble = knee_sub.add_parser("assemble", help="write a knee .osim from the segmentation's meshes and landmarks")
     assemble.add_argument("--meshes", required=True, help="segmentation meshes folder (results/<subject>/meshes)")
@@ -321,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--trial", required=True, help="measured kinematics (.csv or .sto of body transforms)")
     simulate.add_argument("--loads", required=True, help="muscle_forces.csv of the trial, or 'none'")
     simulate.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
-    simulate.add_argument("--out", required=True, help="output folder")
+    simulate.add_argument("--out", required=True, help="output folder (kinematics.csv with the measured columns, "
+                                                        "kinematics.mot, forces.csv, pressure/, qc.json)")
     simulate.add_argument("--config", help="YAML config; its 'calibration:' section (contact, posture, ...) is used "
                                            "(default: the settings recorded in --params' calibrated.yaml)")
     simulate.set_defaults(func=_cmd_knee)
@@ -359,8 +361,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "config's calibration.workers, else 1; the numbers do not "
                                                  "depend on it)")
     cal.add_argument("--out", required=True, help="output folder (doe.csv, calibrated.yaml, sensitivity.csv, "
+                                                   "identifiability.csv, identifiable_combinations.csv, "
                                                    "kinematics.csv, qc.json, figures/)")
-    cal.add_argument("--config", help="YAML config; its 'calibration:' section is used")
+    cal.add_argument("--config", help="YAML config; its 'calibration:' section is used, and must list the "
+                                      "parameters to calibrate (calibration.parameters)")
     cal.set_defaults(func=_cmd_calibrate)
 
     pred = sub.add_parser("predict", help="stage 4: load-controlled prediction (PID quadriceps force and "
@@ -375,8 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"),
                       help="processes for the gain tuning (default: the config's prediction.workers, else 1; "
                            "the numbers do not depend on it)")
-    pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, forces.csv, pid.csv, "
-                                                    "pressure/, qc.json, figures/)")
+    pred.add_argument("--out", required=True, help="output folder (gains.csv, kinematics.csv, kinematics.mot, "
+                                                    "forces.csv, pid.csv, pressure/, stress.csv and stress/ with "
+                                                    "finite-element contact, qc.json, figures/)")
     pred.add_argument("--config", help="YAML config; its 'prediction:' section is used")
     pred.set_defaults(func=_cmd_predict)
 
