@@ -1,5 +1,7 @@
 """Measured kinematics readers: CSV of Grood & Suntay columns and OpenSim body-transform tables."""
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -29,12 +31,35 @@ def test_csv_in_degrees_and_millimetres_is_converted(tmp_path):
     ({"tf_flexion_rad": [0.1, 0.2], "tf_anterior_translation_m": [3.0, 4.0]}, "wrong units"),
     ({"tf_flexion_rad": [0.1, np.nan], "tf_anterior_translation_m": [0.001, 0.002]}, "non-finite"),
     ({"tf_flexion_rad": [0.1, 0.2], "tf_anterior_m": [0.001, 0.002]}, "unknown name"),
+    # the column as the file has it, in its unit, and the file line (not the internal _rad name)
+    ({"tf_flexion_deg": [10.0, 20.0, np.nan], "tf_anterior_translation_mm": [1.0, 2.0, 3.0]},
+     r"column tf_flexion_deg: expected finite values in every frame \(found 1 missing or non-finite \(first at "
+     r"line 4\)\)"),
+    ({"tf_flexion_deg": [10.0, 200.0], "tf_anterior_translation_mm": [1.0, 2.0]},
+     r"column tf_flexion_deg: expected \|values\| <= 180 deg .*found 200\)"),
+    ({"tf_flexion_deg": [10.0, 20.0], "tf_anterior_translation_mm": [1.0, 300.0]},
+     r"column tf_anterior_translation_mm: expected \|values\| <= 200 mm .*found 300\)"),
+    ({"knee_flexion": [10.0, 20.0], "tf_anterior_translation_mm": [1.0, 2.0]},
+     r"knee flexion column: expected the measured knee flexion, tf_flexion_deg or tf_flexion_rad"),
 ])
 def test_csv_bad_input(tmp_path, columns, message):
     path = tmp_path / "bad.csv"
     pd.DataFrame(columns).to_csv(path, index=False)
     with pytest.raises(InputError, match=message):
         read_kinematics_csv(path)
+
+
+@pytest.mark.parametrize("separator", [";", "\t"])
+def test_csv_separated_by_something_else_is_named(tmp_path, separator):
+    """A spreadsheet's semicolon (or tab) export reads as one column: said so, not 'no flexion column'."""
+    from kneeflow.predict.trial import read_targets
+
+    path = tmp_path / "trial.csv"
+    pd.DataFrame({"time_s": [0.0, 0.1], "tf_flexion_deg": [10.0, 20.0],
+                  "tf_anterior_translation_mm": [1.0, 2.0]}).to_csv(path, index=False, sep=separator)
+    for reader in (read_kinematics_csv, read_targets):
+        with pytest.raises(InputError, match=f"expected comma-separated columns.*separated by {re.escape(repr(separator))}"):
+            reader(path)
 
 
 class _Knee:

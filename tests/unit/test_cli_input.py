@@ -71,6 +71,9 @@ def test_equilibrium_settings_from_a_config():
     (["ms", "--model", "m.osim", "--markers", "t.trc", "--mass-kg", "7500"], "--mass-kg: expected a body mass in kg"),
     (["predict", "--knee", "k", "--params", "none", "--trial", "t", "--loads", "none", "--workers", "0"],
      "--workers: expected a number of processes"),
+    # the option as typed, in its unit (the phantom said 'spacing_m: expected a voxel spacing > 0 (m)')
+    (["phantom-ct", "--mesh", "bone.stl:bone", "--spacing-mm", "0"], "--spacing-mm: expected a voxel spacing in mm"),
+    (["phantom-ct", "--mesh", "bone.stl:bone", "--noise-hu", "-5"], "--noise-hu: expected a noise sd in HU"),
 ])
 def test_out_of_range_options_are_usage_errors(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as stopped:

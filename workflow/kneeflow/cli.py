@@ -263,12 +263,16 @@ def build_parser() -> argparse.ArgumentParser:
     phantom.add_argument("--mesh", action="append", required=True,
                          help="PATH:MATERIAL[:POSE_JSON] (materials: bone, metal, polyethylene, soft_tissue, fat)")
     phantom.add_argument("--out", required=True, help="output NIfTI (.nii.gz)")
-    phantom.add_argument("--spacing-mm", type=float, default=0.5)
-    phantom.add_argument("--margin-mm", type=float, default=20.0)
-    phantom.add_argument("--rotation-deg", type=float, nargs=3, default=(0.0, 0.0, 0.0),
-                         help="voxel-grid rotation, Euler xyz (deg): an oblique scan")
-    phantom.add_argument("--psf-sigma-mm", type=float, default=0.4)
-    phantom.add_argument("--noise-hu", type=float, default=20.0)
+    phantom.add_argument("--spacing-mm", type=_bounded(float, 0.05, 10.0, "a voxel spacing in mm"), default=0.5,
+                         help="isotropic voxel spacing (mm, default 0.5)")
+    phantom.add_argument("--margin-mm", type=_bounded(float, 0.0, 500.0, "a margin in mm"), default=20.0,
+                         help="space around the meshes (mm, default 20)")
+    phantom.add_argument("--rotation-deg", type=_bounded(float, -360.0, 360.0, "an angle in deg"), nargs=3,
+                         default=(0.0, 0.0, 0.0), help="voxel-grid rotation, Euler xyz (deg): an oblique scan")
+    phantom.add_argument("--psf-sigma-mm", type=_bounded(float, 0.0, 10.0, "a blur sd in mm"), default=0.4,
+                         help="scanner blur, Gaussian sd (mm, default 0.4)")
+    phantom.add_argument("--noise-hu", type=_bounded(float, 0.0, 1000.0, "a noise sd in HU"), default=20.0,
+                         help="image noise sd (HU, default 20)")
     phantom.add_argument("--seed", type=int, default=0)
     phantom.add_argument("--units", choices=("m", "mm"), default="m", help="units of the mesh files")
     phantom.set_defaults(func=_cmd_phantom_ct)

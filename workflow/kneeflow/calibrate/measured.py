@@ -36,6 +36,7 @@ import pandas as pd
 
 from ..errors import InputError
 from ..knee.kinematics import GS_COLUMNS, grood_suntay_coordinates
+from ..tables import read_csv_table
 
 #: largest plausible magnitudes: rotations (rad), translations (m) of a knee joint coordinate
 MAX_ROTATION_RAD = np.deg2rad(180.0)
@@ -74,27 +75,34 @@ class MeasuredKinematics:
 MIN_LARGEST_TRANSLATION_MM = 0.1
 
 
-def _check_range(path, column: str, values: np.ndarray) -> None:
+#: a column's unit suffix -> (unit, SI per unit) for messages in the file's own unit
+_SHOWN_UNITS = {"_deg": ("deg", np.pi / 180.0), "_mm": ("mm", 1e-3)}
+
+
+def _check_range(path, name: str, values: np.ndarray, column: str | None = None,
+                 first_line: int | None = None) -> None:
+    """Finite values (SI: rad, m) within the range of the knee coordinate ``name`` (``tf_flexion_rad``,
+    ...). The message names ``column`` as the file has it (default ``name``), in its own unit
+    (``_deg``, ``_mm``); ``first_line``: the file line of the first frame, for the message (else
+    the frame number)."""
+    column = column or name
     if not np.all(np.isfinite(values)):
         bad = np.flatnonzero(~np.isfinite(values))
+        where = f"line {int(bad[0]) + first_line}" if first_line else f"frame {int(bad[0]) + 1}"
         raise InputError(path, f"column {column}", "finite values in every frame",
-                         f"{len(bad)} missing or non-finite (first at row {int(bad[0]) + 1})")
-    limit, unit = (MAX_ROTATION_RAD, "rad") if column.endswith("_rad") else (MAX_TRANSLATION_M, "m")
+                         f"{len(bad)} missing or non-finite (first at {where})")
+    limit, unit = (MAX_ROTATION_RAD, "rad") if name.endswith("_rad") else (MAX_TRANSLATION_M, "m")
+    unit, scale = next((shown for suffix, shown in _SHOWN_UNITS.items() if column.endswith(suffix)), (unit, 1.0))
     worst = float(np.max(np.abs(values))) if len(values) else 0.0
     if worst > limit:
-        raise InputError(path, f"column {column}", f"|values| <= {limit:g} {unit} (a knee joint coordinate in "
-                         f"{unit}; wrong units?)", f"{worst:.4g}")
+        raise InputError(path, f"column {column}", f"|values| <= {limit / scale:g} {unit} (a knee joint coordinate "
+                         f"in {unit}; wrong units?)", f"{worst / scale:.4g}")
 
 
 def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
     """Measured kinematics from a CSV of Grood & Suntay columns (see the module docstring)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "measured kinematics", "an existing CSV file", "no such file")
-    try:
-        frame = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise InputError(path, "measured kinematics", "a CSV table with a header row", str(exc)) from None
+    frame = read_csv_table(path, "measured kinematics")
     if len(frame) < 2:
         raise InputError(path, "measured kinematics", "at least two rows of measured kinematics",
                          f"{len(frame)} row(s)")
@@ -111,7 +119,7 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
         if rest not in GS_COLUMNS:
             raise InputError(path, f"column {column}", "a Grood & Suntay coordinate: tf_ or pf_ followed by "
                              + ", ".join(GS_COLUMNS) + " (or _deg / _mm)", "unknown name")
-        _check_range(path, f"{prefix}_{rest}", values)
+        _check_range(path, f"{prefix}_{rest}", values, str(column), first_line=2)
         joints[prefix][rest] = values
         if str(column).endswith("_translation_mm"):
             largest_mm[str(column)] = float(np.max(np.abs(values))) * 1e3
@@ -121,7 +129,7 @@ def read_kinematics_csv(path: str | os.PathLike) -> MeasuredKinematics:
                          f"trial reach more than {MIN_LARGEST_TRANSLATION_MM:g} mm)",
                          f"all within {max(largest_mm.values()):.3g}: are they in metres (use _m columns)?")
     if "flexion_rad" not in joints["tf"]:
-        raise InputError(path, "column tf_flexion_rad", "the measured knee flexion (tf_flexion_rad or tf_flexion_deg)",
+        raise InputError(path, "knee flexion column", "the measured knee flexion, tf_flexion_deg or tf_flexion_rad",
                          f"columns: {', '.join(map(str, frame.columns))}")
     if len(joints["tf"]) < 2:
         raise InputError(path, "measured kinematics", "flexion and at least one measured secondary coordinate",
