@@ -212,3 +212,24 @@ def test_predict_workers_from_the_config_or_the_option(tmp_path, monkeypatch, co
     args = ["-q", "predict", "--knee", "k", "--params", "none", "--trial", "t", "--loads", "none",
             "--out", str(tmp_path / "out"), "--config", str(_config(tmp_path, config)), *option]
     assert main(args) == 2 and seen == {"workers": expected}
+
+
+@pytest.mark.parametrize("config, option, expected", [
+    ({"demo": {"seed": 7}}, [], 7),
+    ({"demo": {"seed": 7}}, ["--seed", "3"], 3),              # the option given overrides the config (it did not)
+    ({}, [], 0),
+])
+def test_demo_seed_from_the_option_or_the_config(tmp_path, monkeypatch, config, option, expected):
+    import kneeflow.demo.generate as generate
+    from kneeflow.cli import main
+
+    seen = {}
+
+    def fake_generate(out, seed=0, **kwargs):
+        seen["seed"] = seed
+        return {}
+
+    monkeypatch.setattr(generate, "generate_demo_subject", fake_generate)
+    assert main(["-q", "demo", "--out", str(tmp_path / "demo"), "--config", str(_config(tmp_path, config)),
+                 *option]) == 0
+    assert seen == {"seed": expected}

@@ -42,7 +42,7 @@ def _cmd_demo(args) -> dict:
 
     section = _read_config(args.config).get("demo", {})
     return generate_demo_subject(
-        args.out, seed=int(section.get("seed", args.seed)),
+        args.out, seed=args.seed if args.seed is not None else int(section.get("seed", 0)),
         spacing_m=float(section.get("spacing_mm", 0.5)) * 1e-3,
         noise_hu=float(section.get("noise_hu", 20.0)),
         psf_sigma_m=float(section.get("psf_sigma_mm", 0.4)) * 1e-3)
@@ -255,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="generate the synthetic demo subject (CT, implant CAD, truth)")
     demo.add_argument("--out", required=True, help="output folder, e.g. resources/demo")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, help="every random draw of the subject (default: the config's demo.seed, "
+                                               "else 0)")
     demo.add_argument("--config", help="YAML config; its 'demo:' section is used")
     demo.set_defaults(func=_cmd_demo)
 
