@@ -90,6 +90,25 @@ def test_bad_bounds_are_one_clear_error(lenhart, tmp_path, capsys):
     assert not (tmp_path / "out" / "doe.csv").exists()
 
 
+def test_loads_no_parameter_set_can_balance_stop_before_the_design(lenhart, tmp_path, capsys):
+    """Loads under which the knee with its own properties has no equilibrium: one message naming
+    the loads, from the initial model's trial, before the design (all of it failed point by point,
+    143 s on the demo, and the message blamed the design points)."""
+    from kneeflow.cli import main
+
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump(CONFIG))
+    loads = tmp_path / "muscle_forces.csv"
+    pd.DataFrame({"time_s": [0.0, 100.0], "semimem_r_N": [1e5, 1e5]}).to_csv(loads, index=False)
+    code = main(["calibrate", "--knee", str(lenhart / "lenhart2015.osim"),
+                 "--trial", str(lenhart / "dynamic_mri" / "passive_body_transformations.sto"), "--loads", str(loads),
+                 "--out", str(tmp_path / "out"), "--config", str(config)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert f"check the loads, --loads {loads}" in err and "the initial (nominal) model's trial failed" in err
+    assert "design 1/" not in err and not (tmp_path / "out").exists()
+
+
 def test_workers_flag_overrides_the_config_and_is_checked(lenhart, tmp_path, capsys):
     from kneeflow.cli import main
 

@@ -28,8 +28,8 @@ import pandas as pd
 from ..knee.equilibrium import EquilibriumSettings
 from ..knee.spec import KneeSpec, cached_knee
 from .identifiability import identifiable_combinations, one_sided_slopes, parameter_identifiability, sensitivity_jacobian
-from .design import (DesignFailed, Evaluation, best, check_failures, distinct_best, evaluate_points, latin_hypercube,
-                     polish, refine, timed_call)
+from .design import (DesignFailed, Evaluation, InitialModelFailed, best, check_failures, distinct_best,
+                     evaluate_points, latin_hypercube, polish, refine, timed_call)
 from .measured import MeasuredKinematics
 from .parameters import Parameter, apply_parameters
 from .trial import DOFS, TrialLoads, kinematic_error, model_kinematics, simulate_trial
@@ -143,6 +143,13 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
     pool = (ProcessPoolExecutor(max_workers=settings.workers, initializer=_quiet_frames)
             if settings.workers > 1 else None)
     try:
+        # the initial (nominal) model first: its trial is one of the runs after the search, and
+        # the calibration fails if it fails, so a setup that no parameter set can simulate (loads,
+        # posture, contact) stops here, not after the whole design has failed point by point
+        initial_job = ({p.name: p.nominal for p in parameters}, ())
+        initial_run = timed_call(outputs, initial_job)
+        if initial_run[1]:
+            raise InitialModelFailed(f"the initial (nominal) model's trial failed: {initial_run[1]}")
         if design is None:
             points = latin_hypercube(parameters, settings.design_points, settings.seed)
             evaluations = evaluate_points(function, parameters, points, "design", settings.workers, progress, pool)
@@ -161,7 +168,7 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
         found = best(evaluations)
         # the runs after the search, in the same pool: the initial (nominal) and calibrated models,
         # +-1 sd of each parameter, and the cruciate-deficient calibration space
-        jobs = {"initial": ({p.name: p.nominal for p in parameters}, ()), "calibrated": (dict(found.values), ())}
+        jobs = {"calibrated": (dict(found.values), ())}
         for p in parameters:
             for sign in (-1.0, 1.0):
                 values = dict(found.values)
@@ -176,12 +183,12 @@ def calibrate(spec: KneeSpec, measured: MeasuredKinematics, loads: TrialLoads, p
             ran = dict(zip(jobs, pool.map(timed_call, [outputs] * len(jobs), jobs.values())))
         else:
             ran = {key: timed_call(outputs, job) for key, job in jobs.items()}
+        ran["initial"] = initial_run
     finally:
         if pool is not None:
             pool.shutdown()
-    for key in ("initial", "calibrated"):
-        if ran[key][1]:
-            raise DesignFailed(f"the {key} model's trial failed: {ran[key][1]}")
+    if ran["calibrated"][1]:
+        raise DesignFailed(f"the calibrated model's trial failed: {ran['calibrated'][1]}")
     initial, calibrated = ran["initial"][0], ran["calibrated"][0]
 
     # sensitivity at +-1 sd of each parameter

@@ -52,6 +52,11 @@ class DesignFailed(RuntimeError):
     """Too many design points failed; the message summarises them."""
 
 
+class InitialModelFailed(DesignFailed):
+    """The knee with its own (nominal) properties does not simulate the trial: the loads, posture
+    or contact settings are the likely cause, and every design point would fail the same way."""
+
+
 def latin_hypercube(parameters: list[Parameter], n: int, seed: int = 0, iterations: int = 1000) -> np.ndarray:
     """(n, p) maximin Latin hypercube in the parameters' bounds (scikit-optimize ``Lhs``)."""
     from skopt.sampler import Lhs

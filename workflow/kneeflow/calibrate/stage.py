@@ -33,7 +33,7 @@ from ..knee.equilibrium import EquilibriumSettings, equilibrium_settings
 from ..provenance import provenance, staged_directory, to_jsonable, write_json
 from ..knee.spec import KneeSpec, cached_knee, knee_spec_from_config
 from .calibrate import CalibrationSettings, calibrate, design_chunk
-from .design import DesignFailed, Evaluation, doe_table
+from .design import DesignFailed, Evaluation, InitialModelFailed, doe_table
 from .measured import read_measured_kinematics
 from .parameters import parameter_space
 from .trial import DOFS, TrialLoads, read_muscle_forces
@@ -193,6 +193,10 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
     try:
         result = calibrate(problem.spec, problem.measured, loads, parameters, settings, problem.equilibrium,
                            design=design)
+    except InitialModelFailed as exc:
+        raise InputError(trial_path, "calibration", "a knee that simulates the trial with its own ligament "
+                         f"properties before any is calibrated (check the loads, --loads {loads_path}, and the "
+                         "posture, gravity and contact settings of --config)", str(exc)) from None
     except DesignFailed as exc:
         raise InputError(trial_path, "calibration", "design points whose simulations converge", str(exc)) from None
     wall = time.perf_counter() - t0
