@@ -55,6 +55,10 @@ def test_applied_reference_strain_and_stiffness(dm_knee):
     assert dm_knee.strands is not knee.strands                      # the original is unchanged
     with pytest.raises(InputError, match="bundles of the knee"):
         apply_parameters(dm_knee, {"NOPE.stiffness": 1.0})
+    from kneeflow.calibrate.parameters import split_parameters
+    with pytest.raises(InputError, match=r"^calibrated.yaml: parameters NOPE: expected bundles of the knee .* "
+                                         r"\(found not in the knee\)"):
+        split_parameters(dm_knee, {"NOPE.stiffness": 1.0}, "calibrated.yaml")
 
 
 def test_reference_strain_shifts_the_bundle_keeping_its_strands_pattern(dm_knee):

@@ -44,6 +44,8 @@ def test_a_partial_config_and_the_knee_commands_sections_are_accepted(tmp_path):
     ({"step_deg": 0}, "knee.step_deg"),
     ({"grid_spacing_m": 0.5}, "knee.grid_spacing_m: expected a distance-grid spacing in metres"),
     ({"gravity": "yes"}, "knee.gravity: expected true or false"),
+    ({"contact": "rigid"}, "knee.contact: expected one of ef, fe, none"),          # named as the config's key,
+    ({"contact": {"tibiofemoral": "rigid"}}, "knee.contact: expected one of"),     # not blamed on the model
 ])
 def test_the_knee_commands_section_is_checked(section, message):
     with pytest.raises(InputError, match=message.replace(".", r"\.")):

@@ -420,6 +420,10 @@ def test_bounds_frames_and_mot_output(leg, tmp_path):
     assert np.allclose(res_free.coordinate("knee_flex_r"), 2.6, atol=1e-6)
     res = solve_ik(leg, trial, time_range=(trial.time_s[3], trial.time_s[5]))
     assert res.n_frames == 3
+    # a time range outside the trial: named as the option, with the trial's span
+    with pytest.raises(InputError, match=r"time range \(--time-range, ms.time_range_s\): expected times within the "
+                                         r"trial's 0-.* s \(found 10-20 s: no frame\)"):
+        solve_ik(leg, trial, time_range=(10.0, 20.0))
     out = res.write_mot(tmp_path / "ik.mot", leg)
     sto = read_storage(out)
     assert sto.in_degrees

@@ -206,7 +206,7 @@ def test_run_phantom_ct_unknown_material(tmp_path, sphere):
     with pytest.raises(InputError) as info:
         run_phantom_ct([(str(mesh_path), "titanium", "")], tmp_path / "ct.nii.gz")
     message = str(info.value)
-    assert "specs[0] material" in message and "'bone'" in message and "'titanium'" in message
+    assert "mesh 1 material" in message and "'bone'" in message and "'titanium'" in message
     assert not (tmp_path / "ct.nii.gz").exists()
 
 

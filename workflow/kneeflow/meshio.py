@@ -53,7 +53,7 @@ def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh") ->
     if extent > MAX_KNEE_STRUCTURE_EXTENT_M or extent < MIN_KNEE_STRUCTURE_EXTENT_M:
         hint = "millimetres" if extent > MAX_KNEE_STRUCTURE_EXTENT_M else "too small for a knee structure"
         raise InputError(path, f"{field} units",
-                         f"coordinates in '{units}' as set in config, giving an extent between "
+                         f"coordinates in '{units}' (the unit this file is read in), giving an extent between "
                          f"{MIN_KNEE_STRUCTURE_EXTENT_M * 1e3:.0f} mm and {MAX_KNEE_STRUCTURE_EXTENT_M:.1f} m",
                          f"largest extent {extent:g} m after scaling, which suggests {hint}")
     return mesh

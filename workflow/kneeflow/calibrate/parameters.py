@@ -128,11 +128,10 @@ def parameter_space(entries: list[dict], knee) -> list[Parameter]:
     return out
 
 
-def apply_parameters(knee, values: dict[str, float]):
-    """A copy of ``knee`` with ``values`` ({"<bundle>.stiffness" | "<bundle>.reference_strain" |
-    "<bundle>.femoral_offset_ap_m" | "<bundle>.tibial_offset_ap_m": value}) applied: attachments
-    moved first (copies of the moved strands' paths; evaluators rebuilt), then stiffnesses and
-    slack lengths (reference lengths at the knee's default pose). The original is unchanged."""
+def split_parameters(knee, values: dict[str, float], source=None) -> tuple[dict, dict, dict]:
+    """``values`` by property: (stiffness {bundle: N}, reference strain {bundle: strain}, offsets
+    {(bundle, end): m}); names that are not ``<bundle of the knee>.<property>`` are one
+    :class:`InputError` naming ``source`` (e.g. the calibrated.yaml they came from)."""
     stiffness, strain, offsets = {}, {}, {}
     for name, value in values.items():
         bundle, _, prop = name.partition(".")
@@ -143,12 +142,21 @@ def apply_parameters(knee, values: dict[str, float]):
         elif prop in OFFSETS:
             offsets[(bundle, OFFSETS[prop])] = float(value)
         else:
-            raise InputError(None, f"parameter {name}", "<bundle>.stiffness, .reference_strain, "
-                             ".femoral_offset_ap_m or .tibial_offset_ap_m")
+            raise InputError(source, f"parameter {name}", "<bundle>.stiffness, .reference_strain, "
+                             ".femoral_offset_ap_m or .tibial_offset_ap_m", "another property")
     unknown = sorted((set(stiffness) | set(strain) | {b for b, _ in offsets}) - set(knee.strands.bundles))
     if unknown:
-        raise InputError(None, f"parameters {', '.join(unknown)}", "bundles of the knee "
-                         f"({', '.join(knee.strands.bundles)})")
+        raise InputError(source, f"parameters {', '.join(unknown)}", "bundles of the knee "
+                         f"({', '.join(knee.strands.bundles)})", "not in the knee")
+    return stiffness, strain, offsets
+
+
+def apply_parameters(knee, values: dict[str, float]):
+    """A copy of ``knee`` with ``values`` ({"<bundle>.stiffness" | "<bundle>.reference_strain" |
+    "<bundle>.femoral_offset_ap_m" | "<bundle>.tibial_offset_ap_m": value}) applied: attachments
+    moved first (copies of the moved strands' paths; evaluators rebuilt), then stiffnesses and
+    slack lengths (reference lengths at the knee's default pose). The original is unchanged."""
+    stiffness, strain, offsets = split_parameters(knee, values)
     q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
     # each strand's reference strain before any move: the within-bundle pattern that is kept
     pattern = knee.strands.strains(knee.ligament_paths.lengths(q)[0])

@@ -545,7 +545,7 @@ def run_phantom_ct(specs: list[tuple[str, str, str]], out_path, spacing_m: float
     meshes, structures, paths, poses = [], [], [], []
     t = time.perf_counter()
     for n, spec in enumerate(specs):
-        field = f"specs[{n}]"
+        field = f"mesh {n + 1}"                   # the n-th --mesh of kneeflow phantom-ct
         if isinstance(spec, (str, bytes)) or len(spec) not in (2, 3):
             raise InputError(None, field, "(mesh path, material name[, pose JSON path or ''])", repr(spec))
         mesh_path, material_name = spec[0], spec[1]

@@ -26,7 +26,7 @@ import trimesh
 from ..errors import InputError
 from ..provenance import provenance, staged_directory, write_json
 from .equilibrium import EquilibriumError, equilibrium_settings
-from .model import KneeModel, knee_from_osim
+from .model import CONTACT_MODELS, KneeModel, knee_from_osim
 from .simulate import SimulationResult, laxity_test, passive_flexion
 
 
@@ -169,6 +169,13 @@ def _knee_section(config_section: dict | None) -> dict:
             raise InputError(None, f"knee.{key}", meaning, repr(value))
     if "gravity" in section and not isinstance(section["gravity"], bool):
         raise InputError(None, "knee.gravity", "true or false", repr(section["gravity"]))
+    contact = section.get("contact")
+    if contact is not None:
+        values = contact.values() if isinstance(contact, dict) else [contact]
+        bad = [v for v in values if not isinstance(v, str) or v not in CONTACT_MODELS]
+        if bad:
+            raise InputError(None, "knee.contact", f"one of {', '.join(CONTACT_MODELS)}, for every pair or per pair "
+                             "role or name", repr(contact))
     return section
 
 

@@ -759,8 +759,12 @@ def _frame_selection(markers: MarkerTrajectories, frames, time_range) -> np.ndar
         t = markers.time_s[idx]
         idx = idx[(t >= t0 - 1e-9) & (t <= t1 + 1e-9)]
     if idx.size == 0:
-        raise InputError(markers.source, "frames", "at least one frame in the selection",
-                         f"none (frames={frames}, time_range={time_range})")
+        span = (f"the trial's {markers.time_s[0]:g}-{markers.time_s[-1]:g} s" if markers.n_frames
+                else "a trial with frames")
+        if time_range is not None:
+            raise InputError(markers.source, "time range (--time-range, ms.time_range_s)",
+                             f"times within {span}", f"{time_range[0]:g}-{time_range[1]:g} s: no frame")
+        raise InputError(markers.source, "frames", f"at least one frame of {span}", f"none selected ({frames})")
     return idx
 
 

@@ -306,6 +306,9 @@ def run_prediction(knee_path, params_path, trial_path, loads_path, out_dir, conf
         raise InputError(knee_path, "--knee", "an existing .osim knee model", "no such file")
     spec = knee_spec_from_config(knee_path, section, geometry_dir)
     values = read_calibrated(params_path) if params_path and str(params_path).lower() != "none" else {}
+    if values:                                                # names checked against the knee, before tuning
+        from ..calibrate.parameters import split_parameters
+        split_parameters(cached_knee(spec), values, params_path)
     targets = lowpass_targets(read_targets(trial_path), float(section["target_lowpass_hz"]))
     loads = read_trial_loads(loads_path, float(section["activation"]))
     # the flexion inertia of the shank and foot from the musculoskeletal model (the knee model's
