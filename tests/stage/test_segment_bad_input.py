@@ -141,7 +141,8 @@ def test_cad_in_millimetres_when_config_says_metres(tmp_path, small_ct):
     mesh = trimesh.creation.box(extents=(60.0, 50.0, 70.0))  # millimetres
     path = tmp_path / "femoral_mm.stl"
     mesh.export(path)
-    with pytest.raises(InputError, match=r"femoral_component' units: expected coordinates in 'm' as set in config"):
+    with pytest.raises(InputError, match=r"femoral_component' units: expected coordinates in 'm' \(as set in config: "
+                                         r"segment\.cad_units\)"):
         run_segment(small_ct, tmp_path / "out", cad_paths={"femoral_component": path},
                     config_section={"cad_units": "m"})
     _assert_nothing_written(tmp_path / "out")

@@ -210,6 +210,15 @@ def test_run_phantom_ct_unknown_material(tmp_path, sphere):
     assert not (tmp_path / "ct.nii.gz").exists()
 
 
+def test_run_phantom_ct_mesh_in_millimetres_names_the_units_option(tmp_path, sphere):
+    mesh_path = tmp_path / "ball_mm.stl"
+    sphere.copy().apply_scale(1000.0).export(mesh_path)         # 20 mm radius written in mm
+    with pytest.raises(InputError, match=r"mesh 1 units: expected coordinates in 'm' \(as given: phantom-ct "
+                                         r"--units\).*suggests millimetres"):
+        run_phantom_ct([(str(mesh_path), "bone", "")], tmp_path / "ct.nii.gz")
+    assert not (tmp_path / "ct.nii.gz").exists()
+
+
 def test_point_to_surface_distance_on_sliver_mesh_is_exact():
     """A box of 12 long triangles: distances equal the analytic ones (no centroid bias)."""
     import trimesh

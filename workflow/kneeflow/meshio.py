@@ -29,8 +29,11 @@ _UNIT_SCALE_TO_M = {"m": 1.0, "mm": 1e-3}
 CORRUPT_COORDINATE = 1e4
 
 
-def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh") -> trimesh.Trimesh:
-    """Read a triangle mesh (STL/PLY/OBJ), convert ``units`` ("m" or "mm") to metres, check size."""
+def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh",
+              units_from: str = "the unit this file is read in") -> trimesh.Trimesh:
+    """Read a triangle mesh (STL/PLY/OBJ), convert ``units`` ("m" or "mm") to metres, check size.
+    ``units_from``: where ``units`` came from, for the message of a size that suggests another
+    unit (e.g. ``"segment.cad_units in the config"``)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, field, "an existing mesh file (STL, PLY or OBJ)", "no such file")
@@ -53,7 +56,7 @@ def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh") ->
     if extent > MAX_KNEE_STRUCTURE_EXTENT_M or extent < MIN_KNEE_STRUCTURE_EXTENT_M:
         hint = "millimetres" if extent > MAX_KNEE_STRUCTURE_EXTENT_M else "too small for a knee structure"
         raise InputError(path, f"{field} units",
-                         f"coordinates in '{units}' (the unit this file is read in), giving an extent between "
+                         f"coordinates in '{units}' ({units_from}), giving an extent between "
                          f"{MIN_KNEE_STRUCTURE_EXTENT_M * 1e3:.0f} mm and {MAX_KNEE_STRUCTURE_EXTENT_M:.1f} m",
                          f"largest extent {extent:g} m after scaling, which suggests {hint}")
     return mesh

@@ -553,8 +553,8 @@ def run_phantom_ct(specs: list[tuple[str, str, str]], out_path, spacing_m: float
         if material_name not in MATERIALS:
             raise InputError(mesh_path, f"{field} material", f"one of {sorted(MATERIALS)}",
                              repr(material_name))
-        mesh = load_mesh(mesh_path, units=units, field=f"{field} mesh")
-        mesh, report = repair_closed_mesh(mesh, mesh_path, field=f"{field} mesh")
+        mesh = load_mesh(mesh_path, units=units, field=field, units_from="as given: phantom-ct --units")
+        mesh, report = repair_closed_mesh(mesh, mesh_path, field=field)
         pose = None
         if pose_path:
             pose = _load_pose(pose_path, f"{field} pose")

@@ -185,7 +185,8 @@ def load_cad_meshes(cad_paths: dict[str, str | None], units: str) -> tuple[dict,
     for name, path in cad_paths.items():
         if not path:
             continue
-        mesh = load_mesh(path, units=units, field=f"CAD mesh '{name}'")
+        mesh = load_mesh(path, units=units, field=f"CAD mesh '{name}'",
+                         units_from="as set in config: segment.cad_units")
         mesh, report = repair_closed_mesh(mesh, path=path, field=f"CAD mesh '{name}'")
         meshes[name] = mesh
         reports[name] = report
