@@ -114,6 +114,7 @@ def test_open_insert_solid_is_named(dm_dir, tmp_path):
     from kneeflow.knee.model import knee_from_osim
 
     folder = _geometry_with(tmp_path, dm_dir, "Tibial_Insert_decimated.stl", _holed)
-    with pytest.raises(InputError, match=r"knee_contact: fe.*Tibial_Insert_decimated.stl, which carries it, is not "
-                                         r"a closed solid: open boundaries of \["):
+    with pytest.raises(InputError, match=r"^Tibial_Insert_decimated.stl: contact: knee_contact: fe: .* carries the "
+                                         r"contact surface Tibial_Insert_contact.stl .*Tibial_Insert_decimated.stl, "
+                                         r"which carries it, is not a closed solid: open boundaries of \["):
         knee_from_osim(dm_dir / "DM.osim", contact={"knee_contact": "fe", "default": "ef"}, geometry_dir=folder)

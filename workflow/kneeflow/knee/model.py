@@ -389,12 +389,15 @@ def knee_from_osim(path: str | os.PathLike, side: str = "right", contact: str | 
         if solid is not None:
             solids[name] = solid
             continue
-        found = unusable or (f"the nearest closed mesh, {nearest[0]}, {nearest[1] * 1e3:.2f} mm from it: a "
-                             "cartilage layer on bone" if nearest else "no closed mesh on that frame")
+        if unusable:
+            found = f"{unusable[0]}, which carries it, is not a closed solid: {unusable[1]}"
+        else:
+            found = (f"the nearest closed mesh, {nearest[0]}, {nearest[1] * 1e3:.2f} mm from it: a cartilage layer "
+                     "on bone" if nearest else "no closed mesh on that frame")
         if name in named_contact_pairs(contact, active):
-            raise InputError(cast.mesh_file, f"contact: {name}: fe",
+            raise InputError(unusable[0] if unusable else cast.mesh_file, f"contact: {name}: fe",
                              f"a closed solid on frame {cast.frame} whose boundary carries the contact surface "
-                             f"(the deformable part, e.g. an insert; median distance <= "
+                             f"{cast.mesh_file} (the deformable part, e.g. an insert; median distance <= "
                              f"{FE_SURFACE_ON_SOLID_M * 1e3:g} mm), or contact ef for this pair", found)
         pair_models[name] = "ef"
         note = (f"{name}: elastic foundation, not the finite elements its role's (or the default) entry asks for: "
@@ -478,13 +481,13 @@ FE_SURFACE_ON_SOLID_M = 0.25e-3
 
 
 def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh, folders: list[Path]
-                   ) -> tuple[trimesh.Trimesh | None, tuple[str, float] | None, str | None]:
+                   ) -> tuple[trimesh.Trimesh | None, tuple[str, float] | None, tuple[str, str] | None]:
     """The closed solid (e.g. the tibial insert) whose boundary carries a casting contact surface:
     among the casting body's meshes on the contact mesh's frame, the closed one nearest the
     surface, if within :data:`FE_SURFACE_ON_SOLID_M`, in the contact mesh's frame (finite-element
     contact needs the whole deformable part). Returns (solid or None, (nearest closed mesh file,
-    its median distance in m) or None, why the mesh carrying the surface is unusable, when one
-    carries it but is open beyond repair, or None)."""
+    its median distance in m) or None, (file, why) of a mesh that carries the surface but is open
+    beyond repair, or None)."""
     from ..geometry import SurfaceQuery
     best, nearest, unusable = None, None, None
     for geom in osim.bodies[cast.body].geometry:
@@ -501,7 +504,7 @@ def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh, folders: lis
             except InputError as exc:
                 d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
                 if d <= FE_SURFACE_ON_SOLID_M:
-                    unusable = f"{geom.mesh_file}, which carries it, is not a closed solid: {exc.found}"
+                    unusable = (geom.mesh_file, str(exc.found))
                 continue
         d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
         if nearest is None or d < nearest[1]:
