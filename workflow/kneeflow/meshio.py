@@ -33,7 +33,7 @@ def load_mesh(path: str | os.PathLike, units: str = "m", field: str = "mesh",
               units_from: str = "the unit this file is read in") -> trimesh.Trimesh:
     """Read a triangle mesh (STL/PLY/OBJ), convert ``units`` ("m" or "mm") to metres, check size.
     ``units_from``: where ``units`` came from, for the message of a size that suggests another
-    unit (e.g. ``"segment.cad_units in the config"``)."""
+    unit (e.g. ``"as set in config: segment.cad_units"``)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, field, "an existing mesh file (STL, PLY or OBJ)", "no such file")

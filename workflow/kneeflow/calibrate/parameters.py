@@ -151,12 +151,13 @@ def split_parameters(knee, values: dict[str, float], source=None) -> tuple[dict,
     return stiffness, strain, offsets
 
 
-def apply_parameters(knee, values: dict[str, float]):
+def apply_parameters(knee, values: dict[str, float], source=None):
     """A copy of ``knee`` with ``values`` ({"<bundle>.stiffness" | "<bundle>.reference_strain" |
     "<bundle>.femoral_offset_ap_m" | "<bundle>.tibial_offset_ap_m": value}) applied: attachments
     moved first (copies of the moved strands' paths; evaluators rebuilt), then stiffnesses and
-    slack lengths (reference lengths at the knee's default pose). The original is unchanged."""
-    stiffness, strain, offsets = split_parameters(knee, values)
+    slack lengths (reference lengths at the knee's default pose). The original is unchanged.
+    ``source``: the file the values came from, named by an error (:func:`split_parameters`)."""
+    stiffness, strain, offsets = split_parameters(knee, values, source)
     q = knee.coordinate_matrix(knee.osim.coordinates[knee.flexion].default_value, knee.default_secondary()[None])
     # each strand's reference strain before any move: the within-bundle pattern that is kept
     pattern = knee.strands.strains(knee.ligament_paths.lengths(q)[0])

@@ -291,11 +291,12 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
                          geometry_dir=None) -> dict:
     """Any trial with given parameters (``kneeflow knee simulate``): the knee stage's files
     (kinematics.csv with the measured columns alongside, kinematics.mot, forces.csv, pressure
-    maps, qc.json with the RMS per DOF). Without ``config_section`` (None), the settings the parameters were
-    calibrated with (``calibrated.yaml``'s provenance: contact, loads, posture, gravity, ...)."""
+    maps, qc.json with the RMS per DOF). Without ``config_section`` (None), the settings the
+    parameters were calibrated with (``calibrated.yaml``'s provenance: contact, loads, posture,
+    gravity, ...)."""
     from ..knee.equilibrium import EquilibriumError
     from ..knee.stage import OPTIONAL_OUTPUTS, forces_table, kinematics_table, write_motion, write_pressure_maps
-    from .parameters import apply_parameters, split_parameters
+    from .parameters import apply_parameters
     from .trial import DOFS, kinematic_error, simulate_trial
 
     knee_path = Path(knee_path)
@@ -308,8 +309,7 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
         log.info("settings of the calibration recorded in %s (no --config given)", params_path)
     section = dict(config_section or {})
     knee = knee_spec_from_config(knee_path, section, geometry_dir).build()
-    split_parameters(knee, values, params_path)                # names checked against this knee
-    knee = apply_parameters(knee, values)
+    knee = apply_parameters(knee, values, params_path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         measured = read_measured_kinematics(trial_path, knee)

@@ -497,17 +497,18 @@ def _casting_solid(osim: OsimModel, cast, surface: trimesh.Trimesh, folders: lis
             mesh = load_mesh(_find_mesh(geom.mesh_file, folders), units="m", field=f"{cast.body} geometry")
         except InputError:
             continue
+        open_beyond_repair = None
         if not mesh.is_watertight:
             from ..meshio import repair_closed_mesh
             try:
                 mesh, _ = repair_closed_mesh(mesh, geom.mesh_file, f"{cast.body} geometry")
             except InputError as exc:
-                d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
-                if d <= FE_SURFACE_ON_SOLID_M:
-                    unusable = (geom.mesh_file, str(exc.found))
-                continue
+                open_beyond_repair = str(exc.found)
         d = float(np.median(SurfaceQuery(mesh).distance(surface.triangles_center[::10])))
-        if nearest is None or d < nearest[1]:
+        if open_beyond_repair is not None:
+            if d <= FE_SURFACE_ON_SOLID_M:
+                unusable = (geom.mesh_file, open_beyond_repair)
+        elif nearest is None or d < nearest[1]:
             best, nearest = mesh, (geom.mesh_file, d)
     return (best if nearest is not None and nearest[1] <= FE_SURFACE_ON_SOLID_M else None), nearest, unusable
 
