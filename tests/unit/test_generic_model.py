@@ -250,6 +250,7 @@ def test_write_osim_round_trip(model, tmp_path):
         for attr in ("max_isometric_force", "optimal_fiber_length", "tendon_slack_length",
                      "pennation_angle_at_optimal"):
             assert getattr(other, attr) == pytest.approx(getattr(mu, attr), rel=1e-12)
+        assert other.curves.get("FiberForceLengthCurve") == mu.curves.get("FiberForceLengthCurve"), name
     for name, lig in model.ligaments.items():
         assert back.ligaments[name].slack_length == pytest.approx(lig.slack_length, rel=1e-12)
         assert back.ligaments[name].linear_stiffness == lig.linear_stiffness
@@ -313,6 +314,12 @@ def test_bad_input_names_file_and_field(tmp_path):
     spec["muscles"]["vasmed_r"]["path"][0][0] = "femur_x"
     bad.write_text(yaml.safe_dump(spec))
     with pytest.raises(InputError, match="muscles/vasmed_r/path/0"):
+        load_generic_model(bad)
+    spec = yaml.safe_load(DEFAULT_YAML.read_text())
+    spec["muscles"]["vasmed_r"]["fiber_force_length_curve"] = {"strain_at_zero_force": 0.9,
+                                                             "strain_at_one_norm_force": 0.7}
+    bad.write_text(yaml.safe_dump(spec))
+    with pytest.raises(InputError, match="muscles/vasmed_r/fiber_force_length_curve.*strain_at_zero_force < "):
         load_generic_model(bad)
     with pytest.raises(InputError, match="secondary"):
         load_generic_model(secondary="loose")

@@ -24,7 +24,9 @@ The model (see the YAML file's header for every value and its source):
   joint, as in gait models. ``secondary="free"``: the couplers are kept but not enforced and no
   coordinate is locked (what a knee-mechanics solver that balances the secondary DOF wants).
 * 34 Millard2012EquilibriumMuscle per side (Rajagopal et al. 2016 parameters and paths), the
-  quadriceps inserting on the patella; a patellar tendon (3 strands) and the cruciate and collateral
+  quadriceps inserting on the patella; the passive fibre curves of 20 of them shifted so that the
+  relaxed muscles' hip, knee and ankle moments match Riener & Edrich (1999) (a muscle's
+  ``fiber_force_length_curve``; fitted by ``benchmarks/passive_moments.py --fit``); a patellar tendon (3 strands) and the cruciate and collateral
   ligaments as ``Blankevoort1991Ligament`` strands; one wrap cylinder per side (gastrocnemius over
   the femoral condyles); a common lower-limb marker set.
 
@@ -411,7 +413,8 @@ class _Builder:
                                                              f"{where}/pennation_angle")),
                 max_contraction_velocity=_num(mu.get("max_contraction_velocity", 10.0), path,
                                               f"{where}/max_contraction_velocity"),
-                path=self.geometry_path(mu, where, wrap_objects), properties=dict(base_props))
+                path=self.geometry_path(mu, where, wrap_objects), properties=dict(base_props),
+                curves=_fiber_force_length_curve(mu, path, where))
 
         ligaments = {}
         for name, lig in spec["ligaments"].items():
@@ -557,6 +560,24 @@ def _path_length_at_default(model: OsimModel, path: GeometryPath, poses) -> floa
         T = poses[p.body]
         pts.append(T[:3, :3] @ (p.frame_in_body[:3, :3] @ p.location + p.frame_in_body[:3, 3]) + T[:3, 3])
     return _straight_length(np.array(pts))
+
+
+def _fiber_force_length_curve(muscle: dict, path, where: str) -> dict:
+    """A muscle's ``fiber_force_length_curve`` entry as the Muscle's curves (OpenSim's
+    ``FiberForceLengthCurve`` strains; absent: OpenSim's defaults 0 and 0.7)."""
+    entry = muscle.get("fiber_force_length_curve")
+    if entry is None:
+        return {}
+    keys = ("strain_at_zero_force", "strain_at_one_norm_force")
+    if not isinstance(entry, dict) or set(entry) != set(keys):
+        raise _err(path, f"{where}/fiber_force_length_curve", "{strain_at_zero_force, strain_at_one_norm_force}",
+                   entry)
+    e0 = _num(entry["strain_at_zero_force"], path, f"{where}/fiber_force_length_curve/strain_at_zero_force")
+    e1 = _num(entry["strain_at_one_norm_force"], path, f"{where}/fiber_force_length_curve/strain_at_one_norm_force")
+    if not 0.0 <= e0 < e1:
+        raise _err(path, f"{where}/fiber_force_length_curve", "0 <= strain_at_zero_force < strain_at_one_norm_force",
+                   entry)
+    return {"FiberForceLengthCurve": {"strain_at_zero_force": e0, "strain_at_one_norm_force": e1}}
 
 
 def load_generic_model(path=None, mass_kg: float = REFERENCE_MASS_KG, height_m: float = REFERENCE_HEIGHT_M,

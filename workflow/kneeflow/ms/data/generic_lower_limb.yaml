@@ -48,6 +48,7 @@ gravity: [0.0, -9.80665, 0.0]
 
 references:
   deleva1996: "de Leva P (1996) Adjustments to Zatsiorsky-Seluyanov's segment inertia parameters. J Biomech 29:1223-1230 (Table 4, males)"
+  riener_edrich1999: "Riener R, Edrich T (1999) Identification of passive elastic joint moments in the lower extremities. J Biomech 32:539-544 (passive hip, knee and ankle moments of ten relaxed subjects; the passive fibre curves below are fitted to them)"
   rajagopal2016: "Rajagopal A, Dembia CL, DeMers MS, Delp DD, Hicks JL, Delp SL (2016) Full-body musculoskeletal model for muscle-driven simulation of human gait. IEEE Trans Biomed Eng 63:2068-2079 (values of the distributed model Rajagopal2016.osim, opensim-org/opensim-models)"
   arnold2010: "Arnold EM, Ward SR, Lieber RL, Delp SL (2010) A model of the lower limb for analysis of human movement. Ann Biomed Eng 38:269-279 (muscle architecture used by Rajagopal et al. 2016)"
   ward2009: "Ward SR, Eng CM, Smallwood LH, Lieber RL (2009) Are current measurements of lower extremity muscle architecture accurate? Clin Orthop Relat Res 467:1074-1082 (fibre lengths, pennation)"
@@ -278,7 +279,15 @@ locked_when_coupled: [knee_tz_r, pf_rot_r, pf_tilt_r, pf_tz_r]
 # wraps only where listed. The quadriceps end on the patella (Rajagopal's last point, on the tibial
 # tuberosity, is the patellar tendon here), so their tendon slack length is Rajagopal's minus that
 # patella-to-tibia segment at full extension. Values as in Rajagopal2016.osim (forces rounded to
-# 0.1 N, pennation to 0.01 deg).
+# 0.1 N, pennation to 0.01 deg), except the passive fibre force-length curves where a muscle has a
+# fiber_force_length_curve: with Rajagopal's curve (strain 0 at zero force, 0.7 at one normalised
+# force) the relaxed muscles gave 5-15 times the passive hip and knee moments of riener_edrich1999
+# (knee -100 N m at hip 0, knee 90 deg, measured -6 N m; RMS 59 N m over hip 0-90, knee 0-110,
+# ankle -20..15 deg), and the static optimisation fought them with antagonists (2.3 kN of passive
+# vasti in a seated knee extension). Per muscle group the curve is shifted (its shape kept,
+# strain_at_one_norm_force = strain_at_zero_force + 0.7), the shift fitted to those moments by
+# benchmarks/passive_moments.py --fit (RMS 4.9 N m after); groups the fit leaves at 0 keep
+# Rajagopal's curve. Active properties are unchanged.
 muscles:
   vasmed_r:   # vastus medialis
     max_isometric_force: 2747.8
@@ -286,6 +295,7 @@ muscles:
     tendon_slack_length: 0.145324   # Rajagopal 0.199904 minus its patella-to-tibia segment 0.054580 (now the patellar tendon)
     pennation_angle: 24.19
     source: "rajagopal2016; insertion on the patella (this model)"
+    fiber_force_length_curve: {strain_at_zero_force: 0.26, strain_at_one_norm_force: 0.96}   # riener_edrich1999 fit
     path: [[femur_r, 0.014, -0.2099, 0.0188], [femur_r, 0.0356, -0.2769, 0.0009], [patella_r, 0.0063, 0.0445, -0.017], [patella_r, 0.005, 0.00247, -0.0085]]
   vaslat_r:   # vastus lateralis
     max_isometric_force: 5148.8
@@ -293,6 +303,7 @@ muscles:
     tendon_slack_length: 0.166292   # Rajagopal 0.220601 minus its patella-to-tibia segment 0.054309 (now the patellar tendon)
     pennation_angle: 14.49
     source: "rajagopal2016; insertion on the patella (this model)"
+    fiber_force_length_curve: {strain_at_zero_force: 0.26, strain_at_one_norm_force: 0.96}   # riener_edrich1999 fit
     path: [[femur_r, 0.0048, -0.1854, 0.0349], [femur_r, 0.0269, -0.2591, 0.0409], [patella_r, 0.0103, 0.0423, 0.0141], [patella_r, 0.005, 0.00247, 0.00733]]
   vasint_r:   # vastus intermedius
     max_isometric_force: 1697.4
@@ -300,6 +311,7 @@ muscles:
     tendon_slack_length: 0.148192   # Rajagopal 0.202211 minus its patella-to-tibia segment 0.054018 (now the patellar tendon)
     pennation_angle: 3.62
     source: "rajagopal2016; insertion on the patella (this model)"
+    fiber_force_length_curve: {strain_at_zero_force: 0.26, strain_at_one_norm_force: 0.96}   # riener_edrich1999 fit
     path: [[femur_r, 0.029, -0.1924, 0.031], [femur_r, 0.0335, -0.2084, 0.0285], [patella_r, 0.0058, 0.048, -0.0006], [patella_r, 0.005, 0.00247, -0.00039]]
   recfem_r:   # rectus femoris
     max_isometric_force: 2191.7
@@ -307,6 +319,7 @@ muscles:
     tendon_slack_length: 0.394533   # Rajagopal 0.448494 minus its patella-to-tibia segment 0.053960 (now the patellar tendon)
     pennation_angle: 12.43
     source: "rajagopal2016; insertion on the patella (this model)"
+    fiber_force_length_curve: {strain_at_zero_force: 0.44, strain_at_one_norm_force: 1.14}   # riener_edrich1999 fit
     path: [[pelvis, -0.024, -0.0388, 0.0933], [patella_r, 0.01, 0.049, 0.0007], [patella_r, 0.0121, 0.0437, -0.001], [patella_r, 0.005, 0.00247, 3.0e-05]]
   bflh_r:   # biceps femoris long head
     max_isometric_force: 1313.2
@@ -314,6 +327,7 @@ muscles:
     tendon_slack_length: 0.325227
     pennation_angle: 10.08
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.50, strain_at_one_norm_force: 1.20}   # riener_edrich1999 fit
     path: [[pelvis, -0.104, -0.1191, 0.0586], [tibia_r, -0.0337, -0.035, 0.0253], [tibia_r, -0.0287, -0.0455, 0.0303]]
   bfsh_r:   # biceps femoris short head
     max_isometric_force: 557.1
@@ -328,6 +342,7 @@ muscles:
     tendon_slack_length: 0.347586
     pennation_angle: 14.59
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.50, strain_at_one_norm_force: 1.20}   # riener_edrich1999 fit
     path: [[pelvis, -0.0987, -0.114, 0.0614], [tibia_r, -0.029, -0.0417, -0.0196]]
   semiten_r:   # semitendinosus
     max_isometric_force: 591.3
@@ -335,6 +350,7 @@ muscles:
     tendon_slack_length: 0.247199
     pennation_angle: 13.83
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.50, strain_at_one_norm_force: 1.20}   # riener_edrich1999 fit
     path: [[pelvis, -0.1038, -0.1253, 0.0515], [tibia_r, -0.0312, -0.0508, -0.0229], [tibia_r, 0.0019, -0.0773, -0.0117]]
   gasmed_r:   # gastrocnemius medial head
     max_isometric_force: 3115.5
@@ -358,6 +374,7 @@ muscles:
     tendon_slack_length: 0.276756
     pennation_angle: 21.85
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.14, strain_at_one_norm_force: 0.84}   # riener_edrich1999 fit
     path: [[tibia_r, -0.0076, -0.0916, 0.0098], [calcn_r, 0.0044, 0.031, -0.0053]]
   tibant_r:   # tibialis anterior
     max_isometric_force: 1227.5
@@ -365,6 +382,7 @@ muscles:
     tendon_slack_length: 0.240461
     pennation_angle: 11.18
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.08, strain_at_one_norm_force: 0.78}   # riener_edrich1999 fit
     path: [[tibia_r, 0.0154, -0.1312, 0.0162], [tibia_r, 0.0251, -0.1906, 0.0128], [tibia_r, 0.0233, -0.3659, -0.0132], [calcn_r, 0.1166, 0.0178, -0.0305]]
   tibpost_r:   # tibialis posterior
     max_isometric_force: 1730.2
@@ -372,6 +390,7 @@ muscles:
     tendon_slack_length: 0.280780
     pennation_angle: 12.98
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.14, strain_at_one_norm_force: 0.84}   # riener_edrich1999 fit
     path: [[tibia_r, -0.0041, -0.1304, 0.0103], [tibia_r, -0.0164, -0.3655, -0.0175], [calcn_r, 0.0417, 0.0334, -0.0286], [calcn_r, 0.0772, 0.0159, -0.0281]]
   perbrev_r:   # peroneus brevis
     max_isometric_force: 521.2
@@ -379,6 +398,7 @@ muscles:
     tendon_slack_length: 0.147528
     pennation_angle: 11.76
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.14, strain_at_one_norm_force: 0.84}   # riener_edrich1999 fit
     path: [[tibia_r, -0.0243, -0.2532, 0.0251], [tibia_r, -0.0339, -0.3893, 0.0249], [tibia_r, -0.0285, -0.4004, 0.0255], [calcn_r, 0.0471, 0.027, 0.0233], [calcn_r, 0.0677, 0.0219, 0.0343]]
   perlong_r:   # peroneus longus
     max_isometric_force: 1115.4
@@ -386,6 +406,7 @@ muscles:
     tendon_slack_length: 0.332221
     pennation_angle: 14.21
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.14, strain_at_one_norm_force: 0.84}   # riener_edrich1999 fit
     path: [[tibia_r, -0.02, -0.1373, 0.0282], [tibia_r, -0.0317, -0.39, 0.0237], [tibia_r, -0.0272, -0.4014, 0.024], [calcn_r, 0.0438, 0.023, 0.0221], [calcn_r, 0.0681, 0.0106, 0.0284], [calcn_r, 0.0852, 0.0069, 0.0118], [calcn_r, 0.1203, 0.0085, -0.0184]]
   edl_r:   # extensor digitorum longus
     max_isometric_force: 603.5
@@ -393,6 +414,7 @@ muscles:
     tendon_slack_length: 0.368875
     pennation_angle: 12.51
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.08, strain_at_one_norm_force: 0.78}   # riener_edrich1999 fit
     path: [[tibia_r, -0.016, -0.1157, 0.0205], [tibia_r, 0.0164, -0.376, 0.0112], [calcn_r, 0.0919, 0.036, 0.0008], [calcn_r, 0.1616, 0.0055, 0.013], [toes_r, 0.0003, 0.0047, 0.0153], [toes_r, 0.0443, -0.0004, 0.025]]
   fhl_r:   # flexor hallucis longus
     max_isometric_force: 907.8
@@ -400,6 +422,7 @@ muscles:
     tendon_slack_length: 0.354340
     pennation_angle: 14.78
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.14, strain_at_one_norm_force: 0.84}   # riener_edrich1999 fit
     path: [[tibia_r, -0.031, -0.2163, 0.02], [tibia_r, -0.0242, -0.3671, -0.0076], [calcn_r, 0.0374, 0.0276, -0.0241], [calcn_r, 0.1038, 0.0068, -0.0256], [calcn_r, 0.1726, -0.0053, -0.0269], [toes_r, 0.0155, -0.0064, -0.0265], [toes_r, 0.0562, -0.0102, -0.0181]]
   glmax1_r:   # gluteus maximus (superior)
     max_isometric_force: 983.8
@@ -407,6 +430,7 @@ muscles:
     tendon_slack_length: 0.048841
     pennation_angle: 20.28
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.1231, 0.0345, 0.0563], [pelvis, -0.1257, -0.0242, 0.0779], [femur_r, -0.0444, -0.0326, 0.0302], [femur_r, -0.0277, -0.0566, 0.047]]
   glmax2_r:   # gluteus maximus (middle)
     max_isometric_force: 1406.0
@@ -414,6 +438,7 @@ muscles:
     tendon_slack_length: 0.067887
     pennation_angle: 21.05
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.1317, 0.0087, 0.0462], [pelvis, -0.1344, -0.0609, 0.0813], [femur_r, -0.045, -0.0584, 0.0252], [femur_r, -0.0156, -0.1016, 0.0419]]
   glmax3_r:   # gluteus maximus (inferior)
     max_isometric_force: 947.8
@@ -421,6 +446,7 @@ muscles:
     tendon_slack_length: 0.069717
     pennation_angle: 21.91
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.13, -0.0525, 0.009], [pelvis, -0.1273, -0.1263, 0.0435], [femur_r, -0.0281, -0.1125, 0.0094], [femur_r, -0.006, -0.1419, 0.0411]]
   glmed1_r:   # gluteus medius (anterior)
     max_isometric_force: 1093.5
@@ -428,6 +454,7 @@ muscles:
     tendon_slack_length: 0.055817
     pennation_angle: 18.14
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.0445, 0.0245, 0.1172], [femur_r, -0.0218, -0.0117, 0.0555]]
   glmed2_r:   # gluteus medius (middle)
     max_isometric_force: 765.1
@@ -435,6 +462,7 @@ muscles:
     tendon_slack_length: 0.065249
     pennation_angle: 18.14
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.085, 0.0316, 0.0675], [femur_r, -0.0258, -0.0058, 0.0527]]
   glmed3_r:   # gluteus medius (posterior)
     max_isometric_force: 871.2
@@ -442,6 +470,7 @@ muscles:
     tendon_slack_length: 0.045233
     pennation_angle: 18.14
     source: rajagopal2016
+    fiber_force_length_curve: {strain_at_zero_force: 0.46, strain_at_one_norm_force: 1.16}   # riener_edrich1999 fit
     path: [[pelvis, -0.1152, -0.0073, 0.0526], [femur_r, -0.0309, -0.0047, 0.0518]]
   iliacus_r:   # iliacus
     max_isometric_force: 1021.1
