@@ -135,6 +135,11 @@ def test_muscle_forces_table(tmp_path):
     frame = loads.at(0.25, ["vasmed_r", "recfem_r"])
     assert frame.muscle_tension_n == {"vasmed_r": pytest.approx(150.0)}
     assert frame.muscle_activation == {"recfem_r": 0.01}          # a knee muscle without a tension
+    # the musculoskeletal stage's trial folder (as predict --loads takes) reads its muscle_forces.csv
+    assert read_muscle_forces(tmp_path).muscle_tension_n["vasmed_r"].tolist() == [100.0, 300.0]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"empty.muscle_forces.csv: loads: expected an existing muscle_forces.csv"):
+        read_muscle_forces(tmp_path / "empty")
     pd.DataFrame({"time_s": [0.0, 1.0], "vasmed_r_N": [100.0, -3.0]}).to_csv(path, index=False)
     with pytest.raises(InputError, match=r"vasmed_r_N: expected finite, non-negative.*-3\.0 at time 1 s \(row 3\)"):
         read_muscle_forces(path)

@@ -325,7 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--knee", required=True, help="the knee .osim")
     simulate.add_argument("--params", required=True, help="calibrated.yaml of the calibration, or 'none'")
     simulate.add_argument("--trial", required=True, help="measured kinematics (.csv or .sto of body transforms)")
-    simulate.add_argument("--loads", required=True, help="muscle_forces.csv of the trial, or 'none'")
+    simulate.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (or the musculoskeletal "
+                          "stage's trial folder holding it), or 'none'")
     simulate.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
     simulate.add_argument("--out", required=True, help="output folder (kinematics.csv with the measured columns, "
                                                         "kinematics.mot, forces.csv, pressure/, qc.json)")
@@ -359,7 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--knee", required=True, help="the knee: an OpenSim-JAM .osim (assembled or reference)")
     cal.add_argument("--trial", required=True, help="measured kinematics: CSV of Grood & Suntay columns, or an "
                                                      "OpenSim .sto of body transforms")
-    cal.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (time_s, <muscle>_N), or 'none' "
+    cal.add_argument("--loads", required=True, help="muscle_forces.csv of the trial (time_s, <muscle>_N; or the "
+                                                     "musculoskeletal stage's trial folder holding it), or 'none' "
                                                      "(muscles at calibration.activation)")
     cal.add_argument("--geometry", help="folder of the contact meshes (default: next to the model)")
     cal.add_argument("--workers", type=_bounded(int, 1, 256, "a number of processes"), help="processes for the design and the refinement (default: the "

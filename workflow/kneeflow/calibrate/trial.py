@@ -60,9 +60,14 @@ TENSION_ROUNDOFF_N = 1e-6
 def read_muscle_forces(path: str | os.PathLike, **kwargs) -> TrialLoads:
     """Muscle tensions from a ``time_s``, ``<muscle>_N`` CSV (the musculoskeletal stage's
     ``muscle_forces.csv``); ``kwargs`` set the other :class:`TrialLoads` fields. Values within
-    :data:`TENSION_ROUNDOFF_N` below zero read as zero."""
+    :data:`TENSION_ROUNDOFF_N` below zero read as zero. ``path`` may also be the stage's trial
+    folder (``results/<subject>/ms/<trial>``, as ``kneeflow predict --loads`` takes): its
+    ``muscle_forces.csv`` is read."""
     path = Path(path)
-    frame = read_time_table(path, "loads", "an existing muscle_forces.csv (time_s, <muscle>_N columns)")
+    if path.is_dir():
+        path = path / "muscle_forces.csv"
+    frame = read_time_table(path, "loads", "an existing muscle_forces.csv (time_s, <muscle>_N columns), "
+                            "or the musculoskeletal stage's trial folder holding one")
     time_s = frame["time_s"].to_numpy(float)
     tension = {}
     for column in frame.columns:
