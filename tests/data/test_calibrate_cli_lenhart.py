@@ -129,19 +129,25 @@ def test_workers_flag_overrides_the_config_and_is_checked(lenhart, tmp_path, cap
 
 
 def test_knee_simulate_with_calibrated_parameters(lenhart, tmp_path):
-    """`kneeflow knee simulate` runs another trial (elastic) with a calibrated.yaml."""
+    """`kneeflow knee simulate` runs another trial (elastic) with a calibrated.yaml; its loads given
+    as a musculoskeletal-stage trial folder (a 1 N semimembranosus), whose muscle_forces.csv the
+    provenance checksums."""
     from kneeflow.cli import main
 
     config = tmp_path / "config.yaml"
     config.write_text(yaml.safe_dump(CONFIG))
     params = tmp_path / "calibrated.yaml"
     params.write_text(yaml.safe_dump({"parameters": {"ACLam.reference_strain": {"value": 0.01}}}))
+    ms_trial = tmp_path / "ms" / "elastic"
+    ms_trial.mkdir(parents=True)
+    pd.DataFrame({"time_s": [0.0, 100.0], "semimem_r_N": [1.0, 1.0]}).to_csv(ms_trial / "muscle_forces.csv", index=False)
     out = tmp_path / "elastic"
     code = main(["--quiet", "knee", "simulate", "--knee", str(lenhart / "lenhart2015.osim"), "--params", str(params),
-                 "--trial", str(lenhart / "dynamic_mri" / "elastic_body_transformations.sto"), "--loads", "none",
+                 "--trial", str(lenhart / "dynamic_mri" / "elastic_body_transformations.sto"), "--loads", str(ms_trial),
                  "--out", str(out), "--config", str(config)])
     assert code == 0
     qc = json.loads((out / "qc.json").read_text())
+    assert qc["provenance"]["inputs"]["loads"]["path"] == str(ms_trial / "muscle_forces.csv")
     assert qc["parameters"] == {"ACLam.reference_strain": 0.01} and all(qc["converged"])
     assert {"ap_rms_mm", "ie_rms_deg"} <= set(qc["error"])
     assert any("pf_internal_rotation_rad" in w for w in qc["warnings"])     # the elastic trial's patella

@@ -136,7 +136,9 @@ def test_muscle_forces_table(tmp_path):
     assert frame.muscle_tension_n == {"vasmed_r": pytest.approx(150.0)}
     assert frame.muscle_activation == {"recfem_r": 0.01}          # a knee muscle without a tension
     # the musculoskeletal stage's trial folder (as predict --loads takes) reads its muscle_forces.csv
-    assert read_muscle_forces(tmp_path).muscle_tension_n["vasmed_r"].tolist() == [100.0, 300.0]
+    from_folder = read_muscle_forces(tmp_path)
+    assert from_folder.muscle_tension_n["vasmed_r"].tolist() == [100.0, 300.0]
+    assert from_folder.source == str(path)              # what provenance checksums: the file
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match=r"empty.muscle_forces.csv: loads: expected an existing muscle_forces.csv"):
         read_muscle_forces(tmp_path / "empty")

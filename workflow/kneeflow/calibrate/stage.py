@@ -218,7 +218,7 @@ def run_calibration(knee_path, trial_path, loads_path, out_dir, config_section: 
         "flexion_range_deg": [float(np.rad2deg(problem.measured.flexion_rad[list(settings.frames)].min())),
                               float(np.rad2deg(problem.measured.flexion_rad[list(settings.frames)].max()))],
         "provenance": provenance(section, {"knee": knee_path, "trial": trial_path,
-                                           **({"loads": loads_path} if loads.source else {})}),
+                                           **({"loads": loads.source} if loads.source else {})}),
     }
     qc = {"best_objective": found.result["objective"], "initial": result.initial,
           "evaluations": len(result.evaluations), "failed": int((doe["status"] == "failed").sum()),
@@ -332,7 +332,7 @@ def run_trial_simulation(knee_path, params_path, trial_path, loads_path, out_dir
           "seconds_per_frame": result.seconds,
           "provenance": provenance(section, {"knee": knee_path, "trial": trial_path,
                                              **({"params": params_path} if values else {}),
-                                             **({"loads": loads_path} if loads.source else {})})}
+                                             **({"loads": loads.source} if loads.source else {})})}
     with staged_directory(out_dir, subdirs=("pressure",), owned=OPTIONAL_OUTPUTS) as tmp:
         kin.to_csv(tmp / "kinematics.csv", index=False, float_format="%.9g")
         write_motion(knee, result, tmp / "kinematics.mot")
