@@ -38,6 +38,20 @@ def test_out_of_range_value_names_the_field(repo, schemas):
         validate_config(config, schemas / "config.schema.yaml")
 
 
+def test_alternatives_are_said_in_words(repo, schemas):
+    """anyOf / oneOf fields name each alternative (the message showed the schema's raw anyOf)."""
+    config = _default_config(repo)
+    config["segment"]["face_count"]["femur"] = "many"
+    with pytest.raises(InputError, match=r"segment\.face_count\.femur: expected 0 or an integer in \[500, 2000000\] "
+                                         r"\(found 'many'\)"):
+        validate_config(config, schemas / "config.schema.yaml")
+    config = _default_config(repo)
+    config["calibration"]["contact"] = "rigid"
+    with pytest.raises(InputError, match=r"calibration\.contact: expected one of 'ef', 'fe' or a mapping with "
+                                         r"values 'ef', 'fe', 'none'"):
+        validate_config(config, schemas / "config.schema.yaml")
+
+
 def test_unknown_config_key_is_rejected(repo, schemas):
     config = _default_config(repo)
     config["segment"]["bone_treshold_hu"] = 200

@@ -21,6 +21,34 @@ def _load_schema(schema_path) -> dict:
     return yaml.safe_load(Path(schema_path).read_text())
 
 
+def _describe_alternative(schema) -> str:
+    """One alternative of an ``anyOf``/``oneOf`` in words ("0", "an integer in [500, 2000000]")."""
+    if not isinstance(schema, dict):
+        return str(schema)
+    if "const" in schema:
+        return repr(schema["const"])
+    if "enum" in schema:
+        return "one of " + ", ".join(map(repr, schema["enum"]))
+    kind = schema.get("type")
+    words = {"integer": "an integer", "number": "a number", "string": "text", "boolean": "true or false",
+             "array": "a list", "object": "a mapping", "null": "null"}
+    text = " or ".join(words.get(k, str(k)) for k in (kind if isinstance(kind, list) else [kind])) if kind else "a value"
+    values = schema.get("additionalProperties")
+    if kind == "object" and isinstance(values, dict) and "enum" in values:
+        text += " with values " + ", ".join(map(repr, values["enum"]))
+    low, high = schema.get("minimum"), schema.get("maximum")
+    if low is not None and high is not None:
+        text += f" in [{low}, {high}]"
+    elif low is not None:
+        text += f" >= {low}"
+    elif high is not None:
+        text += f" <= {high}"
+    for key, op in (("exclusiveMinimum", ">"), ("exclusiveMaximum", "<")):
+        if key in schema:
+            text += f" {op} {schema[key]}"
+    return text
+
+
 def _describe(error) -> tuple[str, str, str]:
     """Field path, expectation and found value of a jsonschema error, in words."""
     field = ".".join(str(p) for p in error.absolute_path) or "(top level)"
@@ -37,6 +65,8 @@ def _describe(error) -> tuple[str, str, str]:
         "maximum": f"<= {value}", "exclusiveMinimum": f"> {value}", "exclusiveMaximum": f"< {value}",
         "pattern": f"text matching {value}", "minLength": f"at least {value} character(s)",
     }.get(validator, f"{validator} {value}")
+    if validator in ("anyOf", "oneOf") and isinstance(value, list):
+        expected = " or ".join(_describe_alternative(alternative) for alternative in value)
     description = error.schema.get("description") if isinstance(error.schema, dict) else None
     if description:
         expected += f" ({description})"
