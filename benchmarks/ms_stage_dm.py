@@ -54,6 +54,7 @@ def main(argv=None) -> int:
         "pelvis_residuals": qc["pelvis_residuals"], "reserve_use_rms": qc["reserve_use_rms"],
         "frames_failed": len(qc["frames_failed"]), "frames_at_bound": len(qc["frames_at_bound"]),
         "secondary_coordinates": qc["secondary_coordinates"],
+        "passive_muscle_moments": qc.get("passive_muscle_moments"),
     }
     figures["within_limit"] = wall <= figures["limit_wall_s"]
     out = Path(args.out)

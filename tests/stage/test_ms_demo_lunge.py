@@ -55,6 +55,22 @@ def test_no_muscle_pinned_at_its_bound_and_small_reserves(lunge):
         assert rms <= max(0.05 * peak, 0.25), (coordinate, rms, peak)
 
 
+def test_passive_muscle_moments_of_the_measured_size(lunge):
+    """qc.json compares the trial's passive muscle moments with Riener & Edrich (1999) at the same
+    angles; with Rajagopal's passive curves the knee's was about 20 times the measured one."""
+    _, qc = lunge
+    passive = qc["passive_muscle_moments"]
+    assert set(passive) == {"reference", "hip_flex_r", "knee_flex_r", "ankle_flex_r", "hip_flex_l", "knee_flex_l",
+                            "ankle_flex_l"}
+    for name in ("hip_flex_r", "knee_flex_r", "ankle_flex_r", "knee_flex_l", "ankle_flex_l"):
+        assert passive[name]["difference_rms_Nm"] < 5.0, (name, passive[name])
+        assert passive[name]["riener_edrich_rms_Nm"] > 0.5
+    # the rear hip extends to 21 deg, where the measured flexing moment (19 N m RMS) includes the
+    # hip capsule's and ligaments', which the model lacks: its muscles' share is smaller
+    rear_hip = passive["hip_flex_l"]
+    assert 0.5 < rear_hip["model_rms_Nm"] < rear_hip["riener_edrich_rms_Nm"]
+
+
 def test_pelvis_residuals_small(lunge):
     _, qc = lunge
     for name, summary in qc["pelvis_residuals"].items():

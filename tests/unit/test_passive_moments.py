@@ -6,7 +6,7 @@ import pytest
 
 from kneeflow.ms.generic_model import load_generic_model
 from kneeflow.ms.muscle_model import RigidTendonMuscles
-from kneeflow.ms.passive_moments import passive_muscle_moments, riener_edrich_passive_moments
+from kneeflow.ms.passive_moments import passive_moment_qc, passive_muscle_moments, riener_edrich_passive_moments
 from kneeflow.ms.paths import muscle_tendon_lengths
 
 COORDS = ["hip_flex_r", "knee_flex_r", "ankle_flex_r"]
@@ -65,3 +65,18 @@ def test_generic_model_passive_moments_near_riener_edrich(model):
     assert abs(seated[0]) < 10.0 and abs(seated[1]) < 10.0
     long_sitting = passive_muscle_moments(model, _pose(90.0, 0.0), COORDS)[0]
     assert 20.0 < long_sitting[1] < 70.0 and -80.0 < long_sitting[0] < -30.0
+
+
+def test_passive_moment_qc_compares_at_the_trial_angles():
+    names = ["pelvis_tx", "hip_flex_r", "knee_flex_r", "ankle_flex_r"]
+    angles = np.array([[0.0, 10.0, 20.0, 0.0], [0.0, 60.0, 90.0, 5.0]])
+    q = np.radians(angles)
+    ref = riener_edrich_passive_moments(angles[:, 1], angles[:, 2], angles[:, 3])
+    so = ["hip_flex_r", "knee_flex_r", "ankle_flex_r"]
+    measured = np.stack([ref.hip_flexion_Nm, ref.knee_flexion_Nm, ref.ankle_dorsiflexion_Nm], axis=1)
+    qc = passive_moment_qc(names, q, so, measured + np.array([0.0, 3.0, 0.0]))
+    assert set(qc) == {"hip_flex_r", "knee_flex_r", "ankle_flex_r"}           # no left side in the trial
+    assert qc["hip_flex_r"]["difference_rms_Nm"] == pytest.approx(0.0, abs=1e-12)
+    assert qc["knee_flex_r"]["difference_rms_Nm"] == pytest.approx(3.0)
+    assert qc["knee_flex_r"]["riener_edrich_rms_Nm"] == pytest.approx(float(np.sqrt(np.mean(ref.knee_flexion_Nm ** 2))))
+    assert passive_moment_qc(["hip_flexion_r", "knee_angle_r"], q[:, :2], so[:2], measured[:, :2]) == {}

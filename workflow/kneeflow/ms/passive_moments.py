@@ -27,7 +27,7 @@ import numpy as np
 from .muscle_model import RigidTendonMuscles
 from .paths import moment_arms, muscle_tendon_lengths
 
-__all__ = ["RienerEdrichMoments", "riener_edrich_passive_moments", "passive_muscle_moments"]
+__all__ = ["RienerEdrichMoments", "riener_edrich_passive_moments", "passive_muscle_moments", "passive_moment_qc"]
 
 
 @dataclass(frozen=True)
@@ -75,3 +75,36 @@ def passive_muscle_moments(model, q, coordinates, muscles=None) -> np.ndarray:
     arms, _ = moment_arms(model, q, coordinate_names=list(coordinates))
     arms = np.asarray(arms).reshape(passive.shape[0], passive.shape[1], len(coordinates))
     return np.einsum("nm,nmc->nc", passive, arms)
+
+
+#: the coordinates :func:`passive_moment_qc` compares, per side (OpenSim-JAM / this project's
+#: names; flexion and dorsiflexion positive, as Riener & Edrich's angles here)
+RIENER_EDRICH_COORDINATES = ("hip_flex", "knee_flex", "ankle_flex")
+
+
+def passive_moment_qc(coordinate_names, q_rad, so_coordinates, passive_moments_Nm) -> dict:
+    """The trial's passive muscle moments against Riener & Edrich (1999) at the same angles.
+
+    ``coordinate_names`` / ``q_rad`` (n, len(coordinate_names)): the trial's coordinates;
+    ``so_coordinates`` / ``passive_moments_Nm`` (n, len(so_coordinates)): the passive fibre
+    forces' generalized forces about them. For each side whose ``hip_flex_<s>``, ``knee_flex_<s>``
+    and ``ankle_flex_<s>`` are all among both: per joint the model's RMS and largest passive moment,
+    the measured model's RMS at the trial's angles and the RMS difference (N m). Relaxed subjects'
+    moments of every passive structure, so the comparison says whether the model's passive fibre
+    forces are of the measured size, not what the muscles do in the trial. Empty when no side has
+    the three coordinates."""
+    out = {}
+    for side in ("r", "l"):
+        names = [f"{c}_{side}" for c in RIENER_EDRICH_COORDINATES]
+        if not all(n in coordinate_names and n in so_coordinates for n in names):
+            continue
+        angles = [np.degrees(np.asarray(q_rad)[:, list(coordinate_names).index(n)]) for n in names]
+        ref = riener_edrich_passive_moments(*angles)
+        measured = (ref.hip_flexion_Nm, ref.knee_flexion_Nm, ref.ankle_dorsiflexion_Nm)
+        for name, reference in zip(names, measured):
+            model = np.asarray(passive_moments_Nm)[:, list(so_coordinates).index(name)]
+            k = int(np.nanargmax(np.abs(model)))
+            out[name] = {"model_rms_Nm": float(np.sqrt(np.nanmean(model ** 2))), "model_largest_Nm": float(model[k]),
+                         "riener_edrich_rms_Nm": float(np.sqrt(np.nanmean(reference ** 2))),
+                         "difference_rms_Nm": float(np.sqrt(np.nanmean((model - reference) ** 2)))}
+    return out

@@ -99,6 +99,7 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
     from .inverse_dynamics import inverse_dynamics
     from .inverse_kinematics import solve_ik
     from .muscle_model import RigidTendonMuscles, activation_bounds, lengthening_speeds, muscle_volumes
+    from .passive_moments import passive_moment_qc
     from .paths import moment_arms, muscle_tendon_lengths
     from .static_optimization import solve_static_optimization
 
@@ -190,6 +191,12 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
         "ligaments_in_dynamics": "none: ligaments and springs on the secondary coordinates belong to the knee model",
         "timings_s": timings,
     }
+    passive_qc = passive_moment_qc(dynamics.coordinate_names, q, so_coords, np.einsum("nm,nmc->nc", passive, arms))
+    if passive_qc:
+        qc["passive_muscle_moments"] = {
+            "reference": "Riener & Edrich 1999, J Biomech 32:539 (relaxed subjects, every passive structure; "
+                         "knee extension-limit term left out), at the trial's hip, knee and ankle angles",
+            **passive_qc}
     if reaction is not None:
         body_weight = 9.80665 * sum(b.mass for b in model.bodies.values())
         qc["tibiofemoral_reaction"] = {
