@@ -14,8 +14,10 @@ sign convention of this model (flexion and dorsiflexion positive, moments positi
 direction of positive angle). Those moments include every passive structure (muscles, capsule,
 ligaments, skin), so they bound the muscles' share from above. The knee's extension-limit term
 ``exp(2.220 - 1.50 K)`` (the capsule at full extension, gone by 3 deg) is returned separately and
-not counted in ``knee_flexion_Nm``, which is the moment of the biarticular and uniarticular
-muscles the generic model has.
+not counted in ``knee_flexion_Nm``: no muscle model has a capsule to compare it with.
+
+``passive_moment_qc(...)``: a trial's passive muscle moments against those measured at its angles
+(the musculoskeletal stage's ``qc.json``, ``passive_muscle_moments``).
 """
 
 from __future__ import annotations
