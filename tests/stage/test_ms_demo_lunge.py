@@ -30,11 +30,16 @@ MASS_KG, HEIGHT_M = 78.0, 1.80
 
 
 @pytest.fixture(scope="module")
-def lunge(tmp_path_factory):
+def demo(tmp_path_factory):
     root = tmp_path_factory.mktemp("demo_lunge")
     trials = root / "trials"
     generate_demo_trials(trials, seed=0, mass_kg=MASS_KG, height_m=HEIGHT_M)
-    model = write_osim(None, root / "generic_lower_limb.osim")
+    return root, trials, write_osim(None, root / "generic_lower_limb.osim")
+
+
+@pytest.fixture(scope="module")
+def lunge(demo):
+    root, trials, model = demo
     out = root / "ms"
     run_ms(model, trials / "lunge.trc", out, grf_path=trials / "lunge_grf.mot",
            external_loads_path=trials / "lunge_external_loads.xml", static_path=trials / "static.trc",
@@ -98,3 +103,22 @@ def test_tibiofemoral_contact_in_a_physiological_range(lunge):
     knee = np.degrees(ik[next(c for c in ik.columns if c.startswith("knee_flex_r_"))])
     from kneeflow.demo.trials import LUNGE
     assert abs(knee.max() - LUNGE["knee_flex_r_deg"]) <= 3.0          # IK recovers the lunge's depth
+
+
+def test_seated_trial_without_a_seat_is_flagged(demo, caplog):
+    """The seated knee extension has no seat in its loads: the pelvis residual carries the body
+    weight, and the stage says so (log and qc.json); the lunge, with both feet on plates, does not."""
+    root, trials, model = demo
+    out = root / "ms_seated"
+    with caplog.at_level("WARNING", logger="kneeflow.ms"):
+        run_ms(model, trials / "knee_extension.trc", out, static_path=trials / "static.trc", mass_kg=MASS_KG,
+                    config_section={"marker_cutoff_hz": 6.0, "coordinate_cutoff_hz": 6.0})
+    saved = json.loads((out / "qc.json").read_text())
+    assert len(saved["warnings"]) == 1 and "external support" in saved["warnings"][0]
+    assert "(100% of body weight)" in saved["warnings"][0], saved["warnings"]
+    assert any("external support" in r.getMessage() for r in caplog.records)
+
+
+def test_lunge_has_no_unsupported_weight_warning(lunge):
+    _, qc = lunge
+    assert "warnings" not in qc

@@ -197,8 +197,12 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
             "reference": "Riener & Edrich 1999, J Biomech 32:539 (relaxed subjects, every passive structure; "
                          "knee extension-limit term left out), at the trial's hip, knee and ankle angles",
             **passive_qc}
+    body_weight = 9.80665 * sum(b.mass for b in model.bodies.values())
+    unsupported = _unsupported_weight_warning(qc["pelvis_residuals"], body_weight)
+    if unsupported:
+        log.warning(unsupported)
+        qc["warnings"] = [unsupported]
     if reaction is not None:
-        body_weight = 9.80665 * sum(b.mass for b in model.bodies.values())
         qc["tibiofemoral_reaction"] = {
             "method": "muscle forces + net intersegmental force (Newton's law of the distal bodies), "
                       "medial/lateral split at +-20 mm (Winby et al. 2009); quadriceps through the "
@@ -207,6 +211,25 @@ def musculoskeletal_analysis(model, markers, loads=None, settings: MSSettings = 
             "frames_with_liftoff": int(np.count_nonzero(reaction.liftoff))}
     return MSResult(ik, dynamics, so, so_coords, names,
                     coupling.source if coupling is not None else "default", coupling, qc, reaction)
+
+
+#: a pelvis residual force above this share of body weight (RMS) means external support the loads
+#: lack (a residual of a few per cent is the usual mismatch of model and force plates)
+UNSUPPORTED_WEIGHT_FRACTION = 0.25
+
+
+def _unsupported_weight_warning(residuals: dict, body_weight_n: float) -> str | None:
+    """A warning when the pelvis residual force (RMS of its translational components) exceeds
+    :data:`UNSUPPORTED_WEIGHT_FRACTION` of body weight, else None."""
+    forces = [v["rms"] for v in residuals.values() if v["unit"] == "N"]
+    if not forces or body_weight_n <= 0:
+        return None
+    total = float(np.sqrt(np.sum(np.square(forces))))
+    if total <= UNSUPPORTED_WEIGHT_FRACTION * body_weight_n:
+        return None
+    return (f"the pelvis residual force is {total:.0f} N RMS ({total / body_weight_n:.0%} of body weight): "
+            "the trial has external support that its loads do not include (a seat, a harness, a force plate "
+            "missing from the external loads?); the joint moments and muscle forces carry that error")
 
 
 def _residual_summary(dynamics) -> dict:
