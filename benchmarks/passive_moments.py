@@ -92,14 +92,16 @@ def measured(H, K, A):
 
 
 def fit_strains(model, H, K, A):
-    """Least-squares fit of each group's passive strain at one normalised force."""
+    """Least-squares fit of each group's shift of the passive curve (``strain_at_zero_force``).
+    Lengths, moment arms and fibre kinematics do not depend on it and are computed once; only the
+    curve is evaluated per trial shift."""
     names = list(model.muscles)
     q = pose(H, K, A)
     lengths = muscle_tendon_lengths(model, q)
     arms, _ = moment_arms(model, q, coordinate_names=list(COORDINATES))
-    kin = RigidTendonMuscles(model.muscles).fiber_kinematics(lengths, np.zeros_like(lengths))
-    scale = np.array([model.muscles[m].max_isometric_force for m in names]) * kin.cos_pennation
-    scale = np.where(kin.at_minimum, 0.0, scale)
+    muscles = RigidTendonMuscles(model.muscles)
+    kin = muscles.fiber_kinematics(lengths, np.zeros_like(lengths))
+    scale = np.where(kin.at_minimum, 0.0, muscles.max_isometric_force * kin.cos_pennation)
     columns = {g: [names.index(f"{m}_r") for m in ms] for g, ms in GROUPS.items()}
     fixed = [j for j, n in enumerate(names) if n.endswith("_r") and not any(j in c for c in columns.values())]
     target = measured(H, K, A)
@@ -116,9 +118,8 @@ def fit_strains(model, H, K, A):
     def residuals(x):
         return np.concatenate([(moments(x) - target).ravel(), PRIOR_NM * x / PRIOR_STRAIN])
 
-    x0 = np.zeros(len(GROUPS))
     sol = least_squares(residuals, np.full(len(GROUPS), 0.1), bounds=(0.0, MAX_SLACK_STRAIN), diff_step=1e-4)
-    rms0 = float(np.sqrt(np.mean((moments(x0) - target) ** 2)))
+    rms0 = float(np.sqrt(np.mean((moments(np.zeros(len(GROUPS))) - target) ** 2)))
     rms1 = float(np.sqrt(np.mean((moments(sol.x) - target) ** 2)))
     return {g: round(float(e), 2) for g, e in zip(GROUPS, sol.x)}, rms0, rms1, bool(sol.success)
 
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "passive_moments.json"))
     parser.add_argument("--fit", action="store_true",
-                        help="also fit each group's passive strain at one normalised force and print it")
+                        help="also fit each group's shift of the passive curve (strain_at_zero_force) and print it")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     model = load_generic_model()
@@ -141,13 +142,13 @@ def main(argv=None) -> int:
         per_joint[joint] = {"rms_difference_Nm": float(np.sqrt(np.mean(d ** 2))),
                             "largest_difference_Nm": float(d[k]),
                             "at_hip_knee_ankle_deg": [float(H[k]), float(K[k]), float(A[k])]}
-    postures = {}
-    for label, (h, k, a) in POSTURES.items():
-        m = passive_muscle_moments(model, pose(h, k, a), COORDINATES)[0]
-        r = measured(np.array([h]), np.array([k]), np.array([a]))[0]
-        postures[label] = {"hip_knee_ankle_deg": [h, k, a],
-                           **{f"{joint}_Nm": {"model": round(float(m[j]), 2), "riener_edrich_1999": round(float(r[j]), 2)}
-                              for j, joint in enumerate(JOINTS)}}
+    angles = np.array(list(POSTURES.values()), float)             # every posture in one evaluation
+    model_at = passive_muscle_moments(model, pose(*angles.T), COORDINATES)
+    measured_at = measured(*angles.T)
+    postures = {label: {"hip_knee_ankle_deg": list(hka),
+                        **{f"{joint}_Nm": {"model": round(float(m[j]), 2), "riener_edrich_1999": round(float(r[j]), 2)}
+                           for j, joint in enumerate(JOINTS)}}
+                for (label, hka), m, r in zip(POSTURES.items(), model_at, measured_at)}
     strains = {g: sorted({tuple(model.muscles[f"{m}_r"].curves.get("FiberForceLengthCurve", curve_params(0.0)).values())
                           for m in ms}) for g, ms in GROUPS.items()}
     result = {"model": "kneeflow generic lower limb (75 kg, 1.75 m reference), right leg, rigid tendon, relaxed",
